@@ -1,0 +1,196 @@
+"""Stepping N worlds with SolverMuJoCo: substeps per control step, CUDA graph, layout, overflow.
+
+The simulator owns the physics buffers (model, double-buffered state, control) and the
+per-world layout (table gap, robot base offsets, which object slots are in play). It knows
+nothing about tasks or rewards; the env drives it through these buffers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+import newton
+from kernels.diagnostics import accumulate_overflow
+from kernels.layout import apply_world_layout, hold_parked_objects
+from scenes.scene import NUM_ARMS, Scene
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physics settings. Times in seconds."""
+
+    dt: float = 0.005
+    """Physics substep."""
+    substeps: int = 20
+    """Substeps per control step (0.1 s = the paper's 10 Hz policy with the defaults)."""
+    solver_iterations: int = 20
+    ls_iterations: int = 20
+    cone: str = "elliptic"
+    """Friction cone, "elliptic" (grasp-stable) or "pyramidal" (cheaper)."""
+    impratio: float = 10.0
+    """Frictional-to-normal impedance ratio; higher keeps grasped blocks from creeping."""
+    contacts_per_world: int = 160
+    """MuJoCo contact capacity per world (nconmax)."""
+    constraints_per_world: int = 720
+    """MuJoCo constraint-row capacity per world (njmax)."""
+    use_cuda_graph: bool = True
+    """Capture the control step's substep loop in a CUDA graph (CUDA devices only)."""
+
+    def __post_init__(self):
+        if not 0.0 < self.dt <= 0.02:
+            raise ValueError(f"SimConfig.dt must be in (0, 0.02] s, got {self.dt}")
+        if self.substeps < 2 or self.substeps % 2:
+            raise ValueError(
+                f"SimConfig.substeps must be even and >= 2 (the double-buffered state must end where it "
+                f"started for graph replays), got {self.substeps}"
+            )
+        if self.cone not in ("elliptic", "pyramidal"):
+            raise ValueError(f"SimConfig.cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
+        for name in ("solver_iterations", "ls_iterations", "contacts_per_world", "constraints_per_world"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.impratio < 1.0:
+            raise ValueError(f"SimConfig.impratio must be >= 1, got {self.impratio}")
+
+    @property
+    def control_dt(self) -> float:
+        return self.dt * self.substeps
+
+
+def resolve_device(device: str | None) -> str:
+    """``"cuda"`` when a GPU is there and nothing was asked for, else what was asked for."""
+    if device in (None, "auto"):
+        return "cuda" if wp.is_cuda_available() else "cpu"
+    if device.startswith("cuda") and not wp.is_cuda_available():
+        raise RuntimeError(f"device {device!r} asked for, but Warp finds no CUDA device; use --device cpu")
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    return device
+
+
+class Simulation:
+    """Physics of all worlds of a :class:`~scenes.scene.Scene`."""
+
+    def __init__(self, scene: Scene, config: SimConfig | None = None):
+        self.scene = scene
+        self.config = config = config or SimConfig()
+        self.model = model = scene.model
+        self.device = model.device
+        idx = scene.indices
+        self.num_worlds = idx.num_worlds
+        self.solver = newton.solvers.SolverMuJoCo(
+            model,
+            solver="newton",
+            integrator="implicitfast",
+            cone=config.cone,
+            impratio=config.impratio,
+            iterations=config.solver_iterations,
+            ls_iterations=config.ls_iterations,
+            nconmax=config.contacts_per_world,
+            njmax=config.constraints_per_world,
+            use_mujoco_contacts=True,
+            kinematic_switchable_roots=False,
+        )
+        self.state_0 = model.state()
+        self.state_1 = model.state()
+        self.control = model.control()
+        wp.copy(self.control.joint_target_q, model.joint_target_q)
+        self.observables = self.solver.observables({self.solver.ObservableKind.OVERFLOW})
+        self.overflow_seen = wp.zeros(self.num_worlds, dtype=wp.int32, device=self.device)
+
+        cfg = scene.config
+        n, k = self.num_worlds, cfg.max_objects
+        self.table_gap = wp.full(n, cfg.table_gap, dtype=wp.float32, device=self.device)
+        """(N,) table gap of each world [m]; applied by :meth:`apply_layout`."""
+        self.base_offset = wp.zeros((n, NUM_ARMS), dtype=wp.vec3, device=self.device)
+        """(N, 2) base offset (forward, left [m], yaw [rad]) of each arm in its own frame."""
+        self.object_active = wp.zeros((n, k), dtype=wp.int32, device=self.device)
+        """(N, K) 1 for blocks in play; 0 parks the slot."""
+        self.park_position = wp.array([cfg.park_position(s) for s in range(k)], dtype=wp.vec3, device=self.device)
+        self._all_worlds = wp.ones(n, dtype=wp.int32, device=self.device)
+        self._graph = None
+        self.use_graph = config.use_cuda_graph and wp.get_device(self.device).is_cuda
+        newton.eval_fk(model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0)
+
+    # --- layout -------------------------------------------------------------------------
+    def apply_layout(self, world_mask: wp.array | None = None):
+        """Pose tables and arm bases of the masked worlds (all if None) from ``table_gap``/``base_offset``."""
+        cfg = self.scene.config
+        idx = self.scene.indices
+        wp.launch(
+            apply_world_layout,
+            dim=(self.num_worlds, NUM_ARMS),
+            inputs=[
+                world_mask if world_mask is not None else self._all_worlds,
+                self.table_gap,
+                self.base_offset,
+                idx.table_joint,
+                idx.arm_root_joint,
+                cfg.table_size[0],
+                cfg.table_top,
+                wp.vec2(*cfg.arm_mount),
+            ],
+            outputs=[self.model.joint_X_p],
+            device=self.device,
+        )
+
+    def hold_parked_objects(self):
+        """Return every inactive block to its parking spot, at rest."""
+        idx = self.scene.indices
+        wp.launch(
+            hold_parked_objects,
+            dim=(self.num_worlds, idx.max_objects),
+            inputs=[self.object_active, idx.object_q_start, idx.object_dof_start, self.park_position],
+            outputs=[self.state_0.joint_q, self.state_0.joint_qd],
+            device=self.device,
+        )
+
+    # --- stepping -----------------------------------------------------------------------
+    def simulate(self):
+        """One control step of physics as plain launches (what the CUDA graph replays)."""
+        self.hold_parked_objects()
+        for _ in range(self.config.substeps):
+            self.solver.step(self.state_0, self.state_1, self.control, None, self.config.dt, observables=self.observables)
+            wp.launch(accumulate_overflow, dim=self.num_worlds, inputs=[self.observables.overflow],
+                      outputs=[self.overflow_seen], device=self.device)
+            self.state_0, self.state_1 = self.state_1, self.state_0
+
+    def step(self):
+        """Advance all worlds by one control step (``substeps`` physics steps)."""
+        if not self.use_graph:
+            self.simulate()
+            return
+        if self._graph is None:
+            with wp.ScopedCapture(device=self.device) as capture:
+                self.simulate()
+            self._graph = capture.graph
+        wp.capture_launch(self._graph)
+
+    def forward_kinematics(self):
+        """Recompute ``state_0.body_q`` from ``state_0.joint_q`` (after writing joint coordinates)."""
+        newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0)
+
+    # --- diagnostics --------------------------------------------------------------------
+    def overflowed_worlds(self, clear: bool = True) -> dict[int, int]:
+        """Worlds whose contact/constraint capacity overflowed since the last call: {world: bits}.
+
+        Reads one small array from the device (a sync); call it between rollouts, not per step.
+        """
+        bits = self.overflow_seen.numpy()
+        if clear:
+            self.overflow_seen.zero_()
+        return {int(w): int(bits[w]) for w in np.flatnonzero(bits)}
+
+    def check_capacity(self):
+        """Raise if any world overflowed (results of overflowing steps are not physical)."""
+        bad = self.overflowed_worlds()
+        if bad:
+            w, bits = next(iter(bad.items()))
+            raise RuntimeError(
+                f"MuJoCo capacity overflow in {len(bad)} worlds (first: world {w}, bits {bits:#x}); raise "
+                f"SimConfig.contacts_per_world ({self.config.contacts_per_world}) or constraints_per_world "
+                f"({self.config.constraints_per_world})"
+            )

@@ -1,0 +1,227 @@
+"""Two tables with a gap, one Panda on each, up to ``max_objects`` blocks, replicated to N worlds.
+
+Frame: the origin is the scene centre on the floor, midway between the tables; x points
+across the gap (arm 0's table at -x, arm 1's at +x), z up. A 180 degree turn about the
+z axis maps the scene onto itself with the arms swapped (the mirror map M).
+
+Tables and arm bases are fixed-root bodies, which SolverMuJoCo drives as MuJoCo mocap
+bodies posed from ``model.joint_X_p`` on every step; so the per-world table gap and base
+poses are changed by a kernel writing ``joint_X_p`` (see ``kernels.layout``), without a
+rebuild and without ``notify_model_changed``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+import newton
+
+from .panda import PandaConfig, PandaIndices, add_panda
+
+NUM_ARMS = 2
+
+READY_Q = (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, math.pi / 4, 0.04)
+"""Ready pose: 7 arm angles [rad] (hand pointing down over the table) and finger coordinate [m]."""
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Geometry of one world. Lengths in metres, masses in kg."""
+
+    table_size: tuple[float, float, float] = (0.7, 2.0, 0.4)
+    """Table extent (x across the gap, y along it, height)."""
+    table_gap: float = 0.10
+    """Default gap between the tables' inner edges; each world's gap is changed at reset."""
+    arm_mount: tuple[float, float] = (0.0, -0.5)
+    """Arm 0's base on its table top, relative to the table centre (x, y). Arm 1's is the
+    mirror image (0.0, +0.5) on the other table."""
+    max_objects: int = 8
+    """Object slots per world; unused slots are parked out of reach."""
+    object_size: tuple[float, float, float] = (0.04, 0.04, 0.20)
+    """Block extent; blocks lie on the table with the long side horizontal."""
+    object_mass: float = 0.1
+    object_friction: float = 1.0
+    table_friction: float = 0.6
+    park_height: float = 3.0
+    """Height at which inactive blocks are parked, far above every other body [m]."""
+    panda: PandaConfig = field(default_factory=PandaConfig)
+
+    def __post_init__(self):
+        if any(s <= 0.0 for s in self.table_size):
+            raise ValueError(f"SceneConfig.table_size must be positive, got {self.table_size}")
+        if not 0.0 <= self.table_gap <= 1.0:
+            raise ValueError(f"SceneConfig.table_gap must be in [0, 1] m, got {self.table_gap}")
+        if not 1 <= self.max_objects <= 16:
+            raise ValueError(f"SceneConfig.max_objects must be in [1, 16], got {self.max_objects}")
+        if any(s <= 0.0 for s in self.object_size):
+            raise ValueError(f"SceneConfig.object_size must be positive, got {self.object_size}")
+        if self.object_mass <= 0.0:
+            raise ValueError(f"SceneConfig.object_mass must be > 0, got {self.object_mass}")
+
+    @property
+    def table_top(self) -> float:
+        return self.table_size[2]
+
+    def table_centre_x(self, arm: int, gap: float | None = None) -> float:
+        """x of arm ``arm``'s table centre for a given gap."""
+        gap = self.table_gap if gap is None else gap
+        return (-1.0 if arm == 0 else 1.0) * (0.5 * gap + 0.5 * self.table_size[0])
+
+    def park_position(self, slot: int) -> tuple[float, float, float]:
+        """Parking spot of object slot ``slot``: spaced out high above the scene."""
+        return (0.0, 0.5 * (slot - 0.5 * (self.max_objects - 1)), self.park_height)
+
+
+@dataclass
+class SceneIndices:
+    """Per-world index maps, world-major, as device arrays.
+
+    Worlds are identical copies, so entity ``i`` of world ``w`` is ``w * per_world + i``;
+    that arithmetic is done here once and nowhere else.
+    """
+
+    num_worlds: int
+    max_objects: int
+    table_joint: wp.array2d[wp.int32]
+    """(N, 2) fixed root joint of each arm's table."""
+    arm_root_joint: wp.array2d[wp.int32]
+    """(N, 2) fixed root joint mounting each arm's link 0."""
+    arm_q_start: wp.array2d[wp.int32]
+    """(N, 2) coordinate index of joint 1 of each arm; 7 arm then 2 finger coordinates follow."""
+    arm_dof_start: wp.array2d[wp.int32]
+    """(N, 2) dof index of joint 1 of each arm (same layout as ``arm_q_start``)."""
+    hand_body: wp.array2d[wp.int32]
+    """(N, 2) hand body of each arm; the TCP is ``TCP_OFFSET`` along its z axis."""
+    object_body: wp.array2d[wp.int32]
+    """(N, max_objects) body of each block."""
+    object_q_start: wp.array2d[wp.int32]
+    """(N, max_objects) first coordinate (x, y, z, qx, qy, qz, qw) of each block's free joint."""
+    object_dof_start: wp.array2d[wp.int32]
+    """(N, max_objects) first dof (linear, angular) of each block's free joint."""
+    bodies_per_world: int
+    local: dict = field(default_factory=dict)
+    """Template-world indices by name (for tools and tests)."""
+
+
+@dataclass
+class Scene:
+    model: newton.Model
+    indices: SceneIndices
+    config: SceneConfig
+
+
+def arm_base_xform(config: SceneConfig, arm: int, gap: float, dx: float = 0.0, dy: float = 0.0, dyaw: float = 0.0):
+    """Pose of arm ``arm``'s link 0 for a table gap and a base offset.
+
+    The offset (dx forward, dy left [m], dyaw [rad]) is in the arm's own frame, so equal
+    offsets for both arms keep the scene mirror-symmetric. ``kernels.layout`` computes the
+    same pose on the device.
+    """
+    sign = -1.0 if arm == 0 else 1.0
+    yaw = -sign * math.pi / 2 + dyaw
+    mx, my = config.arm_mount
+    x = config.table_centre_x(arm, gap) - sign * mx + dx * math.cos(yaw) - dy * math.sin(yaw)
+    y = -sign * my + dx * math.sin(yaw) + dy * math.cos(yaw)
+    return wp.transform(wp.vec3(x, y, config.table_top), wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw))
+
+
+def table_xform(config: SceneConfig, arm: int, gap: float) -> wp.transform:
+    return wp.transform(wp.vec3(config.table_centre_x(arm, gap), 0.0, 0.5 * config.table_top), wp.quat_identity())
+
+
+def _build_world(config: SceneConfig) -> tuple[newton.ModelBuilder, dict]:
+    builder = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+    hx, hy, hz = (0.5 * s for s in config.table_size)
+    table_cfg = newton.ModelBuilder.ShapeConfig(density=0.0, mu=config.table_friction, collision_group=1)
+    tables, table_shapes = [], []
+    for arm in range(NUM_ARMS):
+        xf = table_xform(config, arm, config.table_gap)
+        body = builder.add_link(xform=xf, mass=50.0, inertia=wp.mat33(np.eye(3) * 10.0), label=f"table{arm}")
+        tables.append(builder.add_joint_fixed(-1, body, parent_xform=xf, label=f"table{arm}/mount"))
+        table_shapes.append(builder.add_shape_box(body, hx=hx, hy=hy, hz=hz, cfg=table_cfg, label=f"table{arm}/top"))
+        builder.add_articulation([tables[-1]], label=f"table{arm}")
+    arms: list[PandaIndices] = []
+    for arm in range(NUM_ARMS):
+        arms.append(add_panda(
+            builder, arm_base_xform(config, arm, config.table_gap), config=config.panda,
+            collision_group=-(arm + 1), joint_q=READY_Q, prefix=f"arm{arm}",
+        ))
+    ox, oy, oz = (0.5 * s for s in config.object_size)
+    obj_cfg = newton.ModelBuilder.ShapeConfig(
+        density=0.0, mu=config.object_friction, mu_torsional=config.panda.pad_torsional_friction, collision_group=1,
+    )
+    m = config.object_mass
+    # Solid cuboid inertia about its centre; the 20 cm side lies along the body x axis.
+    inertia = wp.mat33(np.diag([m / 12 * (4 * oy * oy + 4 * oz * oz), m / 12 * (4 * ox * ox + 4 * oz * oz), m / 12 * (4 * ox * ox + 4 * oy * oy)]))
+    objects = []
+    for slot in range(config.max_objects):
+        xf = wp.transform(wp.vec3(*config.park_position(slot)), wp.quat_identity())
+        body = builder.add_body(xform=xf, mass=m, inertia=inertia, lock_inertia=True, label=f"object{slot}")
+        builder.add_shape_box(body, hx=oz, hy=ox, hz=oy, cfg=obj_cfg, label=f"object{slot}/box",
+                              custom_attributes={"mujoco:condim": 4})
+        objects.append(body)
+    # The two static tables never need a contact check against each other.
+    builder.add_shape_collision_filter_pair(table_shapes[0], table_shapes[1])
+    local = {"tables": tables, "table_shapes": table_shapes, "arms": arms, "objects": objects}
+    return builder, local
+
+
+def _object_joint(model_builder: newton.ModelBuilder, body: int) -> int:
+    for j, child in enumerate(model_builder.joint_child):
+        if child == body:
+            return j
+    raise KeyError(f"no joint has body {body} as its child")
+
+
+def build_scene(num_worlds: int, config: SceneConfig | None = None, device: str | None = None) -> Scene:
+    """Build the Newton model of ``num_worlds`` identical worlds and their index maps.
+
+    Args:
+        num_worlds: Number of worlds (>= 1).
+        config: Scene geometry; defaults to :class:`SceneConfig`.
+        device: Warp device (``"cpu"``, ``"cuda"``, ``"cuda:0"``); default: Warp's default.
+    """
+    if num_worlds < 1:
+        raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+    config = config or SceneConfig()
+    world, local = _build_world(config)
+    for i, b in enumerate(local["objects"]):
+        local.setdefault("object_joints", []).append(_object_joint(world, b))
+    scene = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
+    scene.replicate(world, num_worlds)
+    model = scene.finalize(device=device)
+
+    bodies = world.body_count
+    joints = world.joint_count
+    coords = world.joint_coord_count
+    dofs = world.joint_dof_count
+    w = np.arange(num_worlds)[:, None]
+
+    def per_world(local_idx, stride):
+        return wp.array((w * stride + np.asarray(local_idx)[None, :]).astype(np.int32), dtype=wp.int32, device=model.device)
+
+    arms = local["arms"]
+    q_start = [world.joint_q_start[a.arm_joints[0]] for a in arms]
+    dof_start = [world.joint_qd_start[a.arm_joints[0]] for a in arms]
+    obj_joints = local["object_joints"]
+    indices = SceneIndices(
+        num_worlds=num_worlds,
+        max_objects=config.max_objects,
+        table_joint=per_world(local["tables"], joints),
+        arm_root_joint=per_world([a.root_joint for a in arms], joints),
+        arm_q_start=per_world(q_start, coords),
+        arm_dof_start=per_world(dof_start, dofs),
+        hand_body=per_world([a.hand_body for a in arms], bodies),
+        object_body=per_world(local["objects"], bodies),
+        object_q_start=per_world([world.joint_q_start[j] for j in obj_joints], coords),
+        object_dof_start=per_world([world.joint_qd_start[j] for j in obj_joints], dofs),
+        bodies_per_world=bodies,
+        local=local,
+    )
+    return Scene(model=model, indices=indices, config=config)
