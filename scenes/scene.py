@@ -225,3 +225,23 @@ def build_scene(num_worlds: int, config: SceneConfig | None = None, device: str 
         local=local,
     )
     return Scene(model=model, indices=indices, config=config)
+
+
+def resting_block_poses(config: SceneConfig, count: int, gap: float | None = None) -> np.ndarray:
+    """(count, 7) poses (x, y, z, qx, qy, qz, qw) of blocks lying flat in rows on the two tables.
+
+    Blocks alternate between arm 0's and arm 1's table; within a table they lie side by side
+    along y with the long side along x, 8 cm apart, the two tables mirror images. A fixed layout for benchmarks and demos;
+    the env samples random ones.
+    """
+    if not 0 <= count <= config.max_objects:
+        raise ValueError(f"count must be in [0, {config.max_objects}], got {count}")
+    poses = np.zeros((count, 7), dtype=np.float32)
+    for i in range(count):
+        arm, row = i % NUM_ARMS, i // NUM_ARMS
+        poses[i, 0] = config.table_centre_x(arm, gap)
+        # Arm 1's rows are the mirror image of arm 0's (180 degrees about z).
+        poses[i, 1] = (1.0 if arm == 0 else -1.0) * (row - 0.5 * (config.max_objects // NUM_ARMS - 1)) * 0.08
+        poses[i, 2] = config.table_top + 0.5 * config.object_size[1] + 1e-3
+        poses[i, 6] = 1.0
+    return poses

@@ -1,0 +1,133 @@
+"""Physics throughput of the two-Panda scene: world-substeps/s and control steps/s.
+
+Builds N worlds with ``--objects`` blocks resting on the tables, captures the control step's
+substep loop in a CUDA graph (GPU), warms up, then times ``--repeats`` runs of ``--steps``
+control steps and reports the median. Success: a table per N, no capacity overflow, no NaN.
+Results are appended as JSON lines to ``--out`` when given.
+
+    python -m tools.bench_sim --device cuda --num-envs 1024,4096,8192
+    python -m tools.bench_sim --device cpu --num-envs 2 --steps 2 --repeats 2
+    python -m tools.bench_sim --device cuda --num-envs 4096 --cone pyramidal --iterations 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from dataclasses import asdict, replace
+
+import numpy as np
+import warp as wp
+
+from bimanual_newton.sim import SimConfig, Simulation, resolve_device
+from scenes.panda import PandaConfig
+from scenes.scene import SceneConfig, build_scene, resting_block_poses
+
+
+def make_sim(num_worlds: int, objects: int, device: str, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> Simulation:
+    """A simulation of ``num_worlds`` worlds with ``objects`` blocks resting on the tables."""
+    sim = Simulation(build_scene(num_worlds, scene_cfg, device), sim_cfg)
+    idx = sim.scene.indices
+    active = np.zeros((num_worlds, scene_cfg.max_objects), dtype=np.int32)
+    active[:, :objects] = 1
+    sim.object_active.assign(active)
+    q = sim.state_0.joint_q.numpy()
+    starts = idx.object_q_start.numpy()[:, :objects]
+    poses = resting_block_poses(scene_cfg, objects)
+    for k in range(objects):
+        q[starts[:, k][:, None] + np.arange(7)[None, :]] = poses[k]
+    sim.state_0.joint_q.assign(q)
+    sim.forward_kinematics()
+    return sim
+
+
+def time_steps(sim: Simulation, steps: int, repeats: int, warmup: int) -> list[float]:
+    """Wall seconds of ``steps`` control steps, ``repeats`` times, after ``warmup`` steps."""
+    for _ in range(warmup):
+        sim.step()
+    wp.synchronize_device(sim.device)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            sim.step()
+        wp.synchronize_device(sim.device)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def bench(num_worlds: int, args, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> dict:
+    t0 = time.perf_counter()
+    sim = make_sim(num_worlds, args.objects, args.device, sim_cfg, scene_cfg)
+    build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    times = time_steps(sim, args.steps, args.repeats, args.warmup)
+    total_s = time.perf_counter() - t0
+    median = statistics.median(times)
+    q = sim.state_0.joint_q.numpy()
+    overflow = sim.overflowed_worlds()
+    result = {
+        "device": wp.get_device(sim.device).name,
+        "num_worlds": num_worlds,
+        "objects": args.objects,
+        "world_substeps_per_s": num_worlds * sim_cfg.substeps * args.steps / median,
+        "control_steps_per_s": num_worlds * args.steps / median,
+        "median_s": median,
+        "spread": (max(times) - min(times)) / median,
+        "build_s": build_s,
+        "warmup_and_timing_s": total_s,
+        "nan": bool(np.isnan(q).any()),
+        "overflow_worlds": len(overflow),
+        "cuda_graph": sim.use_graph,
+        "sim": asdict(sim_cfg),
+        "link_collisions": scene_cfg.panda.link_collisions,
+    }
+    if wp.get_device(sim.device).is_cuda:
+        result["gpu_mem_gb"] = wp.get_mempool_used_mem_current(sim.device) / 1e9 if hasattr(wp, "get_mempool_used_mem_current") else None
+    return result
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda if available)")
+    p.add_argument("--num-envs", default="1024,4096,8192", help="comma-separated world counts")
+    p.add_argument("--objects", type=int, default=8, help="active blocks per world")
+    p.add_argument("--steps", type=int, default=20, help="control steps per timed run")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--cone", default=SimConfig.cone)
+    p.add_argument("--iterations", type=int, default=SimConfig.solver_iterations)
+    p.add_argument("--ls-iterations", type=int, default=SimConfig.ls_iterations)
+    p.add_argument("--substeps", type=int, default=SimConfig.substeps)
+    p.add_argument("--dt", type=float, default=SimConfig.dt)
+    p.add_argument("--link-collisions", action="store_true", help="collide arm links too (slower)")
+    p.add_argument("--out", default=None, help="append JSON lines here")
+    args = p.parse_args(argv)
+    args.device = resolve_device(args.device)
+    sim_cfg = replace(SimConfig(), cone=args.cone, solver_iterations=args.iterations, ls_iterations=args.ls_iterations,
+                      substeps=args.substeps, dt=args.dt)
+    scene_cfg = SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions))
+    sizes = [int(s) for s in args.num_envs.split(",") if s]
+    if any(s < 1 for s in sizes):
+        raise SystemExit(f"--num-envs entries must be >= 1, got {args.num_envs}")
+    rows = []
+    for n in sizes:
+        print(f"[bench_sim] {n} worlds, {args.objects} blocks, {sim_cfg.cone}/{sim_cfg.solver_iterations} it ...", flush=True)
+        r = bench(n, args, sim_cfg, scene_cfg)
+        rows.append(r)
+        print(f"[bench_sim]   {r['world_substeps_per_s']:,.0f} world-substeps/s, {r['control_steps_per_s']:,.0f} "
+              f"control steps/s (spread {r['spread']:.1%}, nan={r['nan']}, overflow worlds={r['overflow_worlds']})", flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(r) + "\n")
+    print("\n| device | worlds | blocks | cone/iters | world-substeps/s | control steps/s | nan | overflow |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['device']} | {r['num_worlds']} | {r['objects']} | {r['sim']['cone']}/{r['sim']['solver_iterations']} | "
+              f"{r['world_substeps_per_s']:,.0f} | {r['control_steps_per_s']:,.0f} | {r['nan']} | {r['overflow_worlds']} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,343 @@
+"""Export a rollout of the bimanual scene as a time-sampled USD stage, for viewing in any USD viewer.
+
+Builds ``--num-envs`` worlds, lays ``--objects`` blocks flat on the two tables (alternating
+between arm 0's and arm 1's table, see ``scenes.scene.resting_block_poses``), holds the arms in
+their ready pose for ``--seconds`` of simulation and writes the chosen worlds to ``--out``:
+one ``UsdGeom.Xform`` per body under ``/World/world_<w>`` with a time-sampled translate and
+orient (one sample per control step, time code = control step, ``timeCodesPerSecond`` =
+control rate), and each visible shape of the body as a geometry prim under it (boxes as
+scaled ``Cube``, capsules as ``Capsule``). Z up, metres (``metersPerUnit`` 1). Worlds are
+not offset: every position in the file is the simulator's true world position, so exported
+worlds lie on top of each other.
+
+The writer (:class:`UsdRecorder`, :func:`export_rollout`) is reusable: another tool steps its own
+env and calls ``recorder.record(state)`` after every control step, then ``recorder.save(path)``.
+``pxr`` (usd-core) is imported only when a stage is written, so importing this module works on
+machines without usd-core.
+
+Success: a line per simulated second, no NaN or capacity-overflow message, the blocks' final
+heights at ``table_top + 0.02`` m (resting flat), and a last line naming the file and its prim
+count; the file opens in ``usdview`` and passes ``pxr.UsdValidation`` without errors
+(``tests/test_usd.py`` checks that).
+
+    python -m tools.export_usd --device cpu --num-envs 2 --seconds 1 --out scene.usda
+    python -m tools.export_usd --num-envs 4 --worlds 0,3 --objects 4 --seconds 5 --out rollout.usd
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import time
+from pathlib import Path
+
+import numpy as np
+
+import newton
+
+from bimanual_newton.sim import SimConfig, Simulation, resolve_device
+from scenes.scene import SceneConfig, build_scene, resting_block_poses
+
+_BODY_KEY = "newtonBody"
+"""customData key of a body prim: the body's index in the Newton model."""
+
+_GEOMETRY = {newton.GeoType.BOX, newton.GeoType.CAPSULE, newton.GeoType.SPHERE, newton.GeoType.CYLINDER}
+"""Shape types written as USD geometry; others (meshes, planes, ...) are skipped with a note."""
+
+_COLOURS = (
+    ("table", (0.55, 0.40, 0.25)),
+    ("object", (0.85, 0.25, 0.20)),
+    ("finger", (0.20, 0.20, 0.22)),
+    ("pad", (0.10, 0.10, 0.10)),
+    ("", (0.88, 0.88, 0.90)),
+)
+"""Display colour by the first matching substring of a shape's or body's label."""
+
+
+def _colour(label: str) -> tuple[float, float, float]:
+    return next(c for key, c in _COLOURS if key in label)
+
+
+def select_bodies(model: newton.Model, worlds: list[int] | None = None) -> np.ndarray:
+    """Model indices of the bodies of ``worlds`` (all worlds if None) and of the shared world -1."""
+    body_world = model.body_world.numpy()
+    if worlds is None:
+        return np.arange(model.body_count)
+    bad = [w for w in worlds if not 0 <= w < model.world_count]
+    if bad:
+        raise ValueError(f"worlds {bad} out of range [0, {model.world_count})")
+    return np.flatnonzero(np.isin(body_world, list(worlds) + [-1]))
+
+
+class UsdRecorder:
+    """Collects body poses of chosen worlds, one frame per :meth:`record`, and writes a USD stage.
+
+    Args:
+        model: The Newton model whose states are recorded.
+        worlds: World indices to keep (all if None); bodies of the shared world -1 are always kept.
+        fps: Frames per second of the recording [Hz], normally the control rate ``1 / control_dt``.
+    """
+
+    def __init__(self, model: newton.Model, worlds: list[int] | None = None, fps: float = 10.0):
+        if fps <= 0.0:
+            raise ValueError(f"fps must be > 0, got {fps}")
+        self.model = model
+        self.fps = fps
+        self.body_ids = select_bodies(model, worlds)
+        """(B,) model indices of the recorded bodies."""
+        self.frames: list[np.ndarray] = []
+        """Recorded (B, 7) body poses (x, y, z, qx, qy, qz, qw), world frame [m]."""
+
+    def record(self, state: newton.State):
+        """Append the current body poses of ``state`` (one device-to-host copy)."""
+        self.frames.append(state.body_q.numpy()[self.body_ids].copy())
+
+    def save(self, path: str | Path) -> int:
+        """Write the recorded frames to ``path`` (.usda text, .usd/.usdc binary); returns the prim count."""
+        if not self.frames:
+            raise RuntimeError("UsdRecorder.save: nothing recorded (call record(state) first)")
+        return write_stage(self.model, self.body_ids, np.stack(self.frames), path, self.fps)
+
+
+def export_rollout(
+    model: newton.Model, frames_of_body_q: np.ndarray, path: str | Path, worlds: list[int] | None = None, fps: float = 10.0
+) -> int:
+    """Write ``frames_of_body_q`` ((F, body_count, 7) poses of all bodies) for ``worlds``; returns the prim count."""
+    frames = np.asarray(frames_of_body_q)
+    if frames.ndim != 3 or frames.shape[1:] != (model.body_count, 7):
+        raise ValueError(f"frames_of_body_q must be (F, {model.body_count}, 7), got {frames.shape}")
+    body_ids = select_bodies(model, worlds)
+    return write_stage(model, body_ids, frames[:, body_ids], path, fps)
+
+
+def _unique_name(name: str, taken: set[str]) -> str:
+    from pxr import Tf
+
+    base = Tf.MakeValidIdentifier(name)
+    out, i = base, 1
+    while out in taken:
+        out, i = f"{base}_{i}", i + 1
+    taken.add(out)
+    return out
+
+
+def _define_shape(stage, parent_path, name: str, geo: int, scale: np.ndarray, xform: np.ndarray, colour):
+    """One geometry prim for a Newton shape (local pose ``xform`` = p, quat xyzw; ``scale`` as Newton's)."""
+    from pxr import Gf, UsdGeom
+
+    path = parent_path.AppendChild(name)
+    if geo == newton.GeoType.BOX:
+        prim = UsdGeom.Cube.Define(stage, path)
+        prim.CreateSizeAttr(2.0)
+        half = (1.0, 1.0, 1.0)
+    elif geo == newton.GeoType.SPHERE:
+        prim = UsdGeom.Sphere.Define(stage, path)
+        prim.CreateRadiusAttr(float(scale[0]))
+        r = float(scale[0])
+        half = (r, r, r)
+    else:  # capsule, cylinder: Newton's (radius, half_height) along local z
+        cls = UsdGeom.Capsule if geo == newton.GeoType.CAPSULE else UsdGeom.Cylinder
+        prim = cls.Define(stage, path)
+        r, hh = float(scale[0]), float(scale[1])
+        prim.CreateRadiusAttr(r)
+        prim.CreateHeightAttr(2.0 * hh)
+        prim.CreateAxisAttr(UsdGeom.Tokens.z)
+        half = (r, r, hh + (r if geo == newton.GeoType.CAPSULE else 0.0))
+    prim.CreateExtentAttr([Gf.Vec3f(*(-h for h in half)), Gf.Vec3f(*half)])
+    prim.CreateDisplayColorAttr([Gf.Vec3f(*colour)])
+    prim.AddTranslateOp().Set(Gf.Vec3d(*(float(v) for v in xform[:3])))
+    qx, qy, qz, qw = (float(v) for v in xform[3:7])
+    prim.AddOrientOp().Set(Gf.Quatf(qw, qx, qy, qz))
+    if geo == newton.GeoType.BOX:
+        prim.AddScaleOp().Set(Gf.Vec3f(*(float(v) for v in scale[:3])))
+    return prim
+
+
+def write_stage(model: newton.Model, body_ids: np.ndarray, frames: np.ndarray, path: str | Path, fps: float) -> int:
+    """Write a USD stage of the bodies ``body_ids`` posed by ``frames`` ((F, B, 7)); returns the prim count.
+
+    Layout: ``/World/world_<w>/<body>`` (``/World/shared`` for world -1) is an Xform per body
+    with time-sampled ``xformOp:translate`` (double3) and ``xformOp:orient`` (quatf) at time
+    codes 0..F-1, and customData ``newtonBody`` = the model body index; under it one geometry
+    prim per visible, non-site shape. Static shapes (no body) of the chosen worlds go under
+    ``/World/.../static``.
+    """
+    from pxr import Gf, Sdf, Usd, UsdGeom
+
+    path = Path(path)
+    if path.suffix not in (".usda", ".usd", ".usdc"):
+        raise ValueError(f"USD path must end in .usda, .usd or .usdc, got {path}")
+    frames = np.asarray(frames, dtype=np.float64)
+    if frames.ndim != 3 or frames.shape[1:] != (len(body_ids), 7):
+        raise ValueError(f"frames must be (F, {len(body_ids)}, 7), got {frames.shape}")
+    if not np.isfinite(frames).all():
+        bad = sorted({int(body_ids[b]) for b in np.argwhere(~np.isfinite(frames))[:, 1]})
+        raise ValueError(f"non-finite poses of bodies {bad[:10]} ({len(bad)} bodies); not writing {path}")
+    num_frames = frames.shape[0]
+
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetTimeCodesPerSecond(fps)
+    stage.SetFramesPerSecond(fps)
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(num_frames - 1)
+    root = UsdGeom.Xform.Define(stage, "/World").GetPrim()
+    stage.SetDefaultPrim(root)
+
+    body_world = model.body_world.numpy()
+    body_label = list(model.body_label)
+    shape_body = model.shape_body.numpy()
+    shape_world = model.shape_world.numpy()
+    shape_type = model.shape_type.numpy()
+    shape_flags = model.shape_flags.numpy()
+    shape_scale = model.shape_scale.numpy()
+    shape_xform = model.shape_transform.numpy()
+    shape_label = list(model.shape_label)
+    site = int(newton.ShapeFlags.SITE)
+    visible = int(newton.ShapeFlags.VISIBLE)
+
+    groups: dict[int, tuple[Sdf.Path, set[str]]] = {}
+
+    def group(w: int):
+        if w not in groups:
+            gpath = root.GetPath().AppendChild("shared" if w < 0 else f"world_{w}")
+            UsdGeom.Xform.Define(stage, gpath)
+            groups[w] = (gpath, set())
+        return groups[w]
+
+    body_paths, translate_paths, orient_paths = {}, [], []
+    for b in body_ids:
+        gpath, taken = group(int(body_world[b]))
+        bpath = gpath.AppendChild(_unique_name(body_label[b].replace("/", "_"), taken))
+        xf = UsdGeom.Xform.Define(stage, bpath)
+        xf.GetPrim().SetCustomDataByKey(_BODY_KEY, int(b))
+        translate_paths.append(xf.AddTranslateOp().GetAttr().GetPath())
+        orient_paths.append(xf.AddOrientOp().GetAttr().GetPath())
+        body_paths[int(b)] = (bpath, set())
+
+    worlds_kept = {int(w) for w in body_world[body_ids]}
+    skipped, statics = {}, {}
+    for s in range(model.shape_count):
+        b = int(shape_body[s])
+        if shape_flags[s] & site or not shape_flags[s] & visible:
+            continue
+        if b >= 0 and b not in body_paths:
+            continue
+        if b < 0 and int(shape_world[s]) not in worlds_kept | {-1}:
+            continue
+        geo = int(shape_type[s])
+        if geo not in _GEOMETRY:
+            skipped[newton.GeoType(geo).name] = skipped.get(newton.GeoType(geo).name, 0) + 1
+            continue
+        if b >= 0:
+            parent, taken = body_paths[b]
+        else:  # static shape: posed in the world frame by its shape transform
+            w = int(shape_world[s])
+            if w not in statics:
+                gpath, taken = group(w)
+                statics[w] = (gpath.AppendChild(_unique_name("static", taken)), set())
+                UsdGeom.Xform.Define(stage, statics[w][0])
+            parent, taken = statics[w]
+        label = shape_label[s] or f"shape{s}"
+        name = _unique_name(label.rsplit("/", 1)[-1], taken)
+        _define_shape(stage, parent, name, geo, shape_scale[s], shape_xform[s], _colour(label))
+    if skipped:
+        print(f"export_usd: skipped shapes of unsupported types {skipped}")
+
+    layer = stage.GetRootLayer()
+    with Sdf.ChangeBlock():
+        for i in range(len(body_ids)):
+            for f in range(num_frames):
+                x, y, z, qx, qy, qz, qw = frames[f, i]
+                layer.SetTimeSample(translate_paths[i], f, Gf.Vec3d(x, y, z))
+                layer.SetTimeSample(orient_paths[i], f, Gf.Quatf(qw, qx, qy, qz))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not layer.Export(str(path)):
+        raise RuntimeError(f"could not write {path}")
+    return sum(1 for _ in stage.Traverse())
+
+
+def place_blocks(sim: Simulation, count: int):
+    """Put blocks 0..count-1 of every world in play, lying flat on the tables at rest; park the others."""
+    cfg, idx = sim.scene.config, sim.scene.indices
+    poses = resting_block_poses(cfg, count)
+    q = sim.state_0.joint_q.numpy()
+    qd = sim.state_0.joint_qd.numpy()
+    q_start, dof_start = idx.object_q_start.numpy(), idx.object_dof_start.numpy()
+    for w in range(sim.num_worlds):
+        for k in range(count):
+            q[q_start[w, k]:q_start[w, k] + 7] = poses[k]
+            qd[dof_start[w, k]:dof_start[w, k] + 6] = 0.0
+    active = np.zeros((sim.num_worlds, idx.max_objects), dtype=np.int32)
+    active[:, :count] = 1
+    sim.state_0.joint_q.assign(q)
+    sim.state_0.joint_qd.assign(qd)
+    sim.object_active.assign(active)
+    sim.hold_parked_objects()
+    sim.forward_kinematics()
+
+
+def _parse_worlds(text: str | None, num_worlds: int) -> list[int]:
+    if text is None or text.strip().lower() == "all":
+        return list(range(num_worlds))
+    worlds = sorted({int(t) for t in text.split(",") if t.strip()})
+    bad = [w for w in worlds if not 0 <= w < num_worlds]
+    if not worlds or bad:
+        raise SystemExit(f"--worlds must list indices in [0, {num_worlds}), got {text!r}")
+    return worlds
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
+    parser.add_argument("--num-envs", type=int, default=2, help="worlds to simulate")
+    parser.add_argument("--worlds", default=None, help="comma list of world indices to export (default: all)")
+    parser.add_argument("--seconds", type=float, default=1.0, help="simulated time [s]")
+    parser.add_argument("--objects", type=int, default=2, help="blocks in play per world, on the table tops")
+    parser.add_argument("--out", required=True, help="output path, .usda (text) or .usd/.usdc (binary)")
+    args = parser.parse_args(argv)
+    if args.num_envs < 1:
+        raise SystemExit(f"--num-envs must be >= 1, got {args.num_envs}")
+    if not args.seconds > 0.0:
+        raise SystemExit(f"--seconds must be > 0, got {args.seconds}")
+    if Path(args.out).suffix not in (".usda", ".usd", ".usdc"):
+        raise SystemExit(f"--out must end in .usda, .usd or .usdc, got {args.out}")
+    worlds = _parse_worlds(args.worlds, args.num_envs)
+    scene_config = SceneConfig()
+    if not 0 <= args.objects <= scene_config.max_objects:
+        raise SystemExit(f"--objects must be in [0, {scene_config.max_objects}], got {args.objects}")
+    if importlib.util.find_spec("pxr") is None:  # fail before simulating, not after
+        raise SystemExit("writing USD needs usd-core (the pxr module): pip install usd-core")
+    device = resolve_device(args.device)
+
+    t0 = time.perf_counter()
+    scene = build_scene(args.num_envs, scene_config, device=device)
+    sim_config = SimConfig()
+    sim = Simulation(scene, sim_config)
+    place_blocks(sim, args.objects)
+    recorder = UsdRecorder(sim.model, worlds, fps=1.0 / sim_config.control_dt)
+    recorder.record(sim.state_0)
+    steps = max(1, round(args.seconds / sim_config.control_dt))
+    steps_per_second = max(1, round(1.0 / sim_config.control_dt))
+    print(f"{args.num_envs} worlds on {device}, {args.objects} blocks each, {steps} control steps "
+          f"(setup {time.perf_counter() - t0:.1f} s)")
+    object_body = scene.indices.object_body.numpy()[:, : args.objects]
+    t0 = time.perf_counter()
+    for step in range(1, steps + 1):
+        sim.step()
+        recorder.record(sim.state_0)
+        if step % steps_per_second == 0 or step == steps:
+            body_q = recorder.frames[-1]
+            z = sim.state_0.body_q.numpy()[object_body, 2] if args.objects else np.zeros(1)
+            print(f"t = {step * sim_config.control_dt:5.2f} s  block z [{z.min():.4f}, {z.max():.4f}] m  "
+                  f"finite {np.isfinite(body_q).all()}  ({time.perf_counter() - t0:.1f} s wall)")
+    sim.check_capacity()
+    count = recorder.save(args.out)
+    print(f"wrote {args.out}: {len(recorder.frames)} frames of {len(recorder.body_ids)} bodies "
+          f"(worlds {worlds}), {count} prims; resting block z = {scene.config.table_top + 0.5 * scene.config.object_size[1]:.4f} m")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
