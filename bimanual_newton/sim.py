@@ -169,6 +169,26 @@ class Simulation:
             self._graph = capture.graph
         wp.capture_launch(self._graph)
 
+    def place_blocks(self, poses: np.ndarray):
+        """Host-side setup (tools, tests): blocks 0..len(poses)-1 of every world in play at rest at
+        ``poses`` (count, 7) or (N, count, 7) (x, y, z, qx, qy, qz, qw); the other slots parked."""
+        idx = self.scene.indices
+        poses = np.broadcast_to(np.asarray(poses, dtype=np.float32), (self.num_worlds, *np.shape(poses)[-2:]))
+        count = poses.shape[1]
+        if poses.shape[2] != 7 or not 0 <= count <= idx.max_objects:
+            raise ValueError(f"poses must be (count <= {idx.max_objects}, 7), got shape {np.shape(poses)}")
+        q, qd = self.state_0.joint_q.numpy(), self.state_0.joint_qd.numpy()
+        q_start, dof_start = idx.object_q_start.numpy()[:, :count], idx.object_dof_start.numpy()[:, :count]
+        q[q_start[..., None] + np.arange(7)] = poses
+        qd[dof_start[..., None] + np.arange(6)] = 0.0
+        active = np.zeros((self.num_worlds, idx.max_objects), dtype=np.int32)
+        active[:, :count] = 1
+        self.state_0.joint_q.assign(q)
+        self.state_0.joint_qd.assign(qd)
+        self.object_active.assign(active)
+        self.hold_parked_objects()
+        self.forward_kinematics()
+
     def forward_kinematics(self):
         """Recompute ``state_0.body_q`` from ``state_0.joint_q`` (after writing joint coordinates)."""
         newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0)

@@ -69,6 +69,14 @@ ARM_KE = (4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0)
 ARM_KD = (450.0, 450.0, 350.0, 350.0, 200.0, 200.0, 200.0)
 ARM_ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.11, 0.11, 0.11)
 
+# Joint limits as MuJoCo's stiff default limit constraint (solref 0.01 s = 2 substeps, critically damped), raw
+# mode, instead of Newton's force-space limit gains, which are soft for 87 N m drives.
+HARD_LIMITS = {
+    "mujoco:solreflimit": wp.vec2(0.01, 1.0),
+    "mujoco:solreflimit_mode": 1,
+    "mujoco:solimplimit": wp.types.vector(5, wp.float32)(0.99, 0.999, 0.001, 0.5, 2.0),
+}
+
 
 @dataclass(frozen=True)
 class PandaConfig:
@@ -78,6 +86,9 @@ class PandaConfig:
     """Finger position gain [N/m]."""
     finger_kd: float = 60.0
     """Finger damping [N s/m]."""
+    finger_armature: float = 0.5
+    """Reflected drive inertia of each finger [kg]. A bare 15 g finger pushed by 35 N sinks
+    centimetres into MuJoCo's soft contacts and limits; the geared drive's inertia stops that."""
     finger_force_limit: float = 35.0
     """Force limit per finger [N] (the hand's 70 N continuous grasp force shared by two fingers)."""
     pad_friction: float = 1.5
@@ -89,7 +100,7 @@ class PandaConfig:
     the workspace clip keeps the links clear, and link contacts dominate solver cost."""
 
     def __post_init__(self):
-        for name in ("finger_ke", "finger_kd", "finger_force_limit", "pad_friction"):
+        for name in ("finger_ke", "finger_kd", "finger_armature", "finger_force_limit", "pad_friction"):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"PandaConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.pad_torsional_friction < 0.0:
@@ -222,7 +233,7 @@ def add_panda(
             target_ke=ARM_KE[i], target_kd=ARM_KD[i], armature=ARM_ARMATURE[i],
             effort_limit=JOINT_EFFORT_LIMIT[i], velocity_limit=JOINT_VELOCITY_LIMIT[i],
             actuator_mode=newton.JointTargetMode.POSITION, target_q=joint_q[i],
-            label=f"{prefix}/joint{i + 1}", custom_attributes={"mujoco:jnt_actgravcomp": True},
+            label=f"{prefix}/joint{i + 1}", custom_attributes={"mujoco:jnt_actgravcomp": True, **HARD_LIMITS},
         )
         p0, p1, radius = _LINK_CAPSULES[i + 1]
         cfg = link_cfg if (config.link_collisions and i >= 1) else visual
@@ -254,10 +265,10 @@ def add_panda(
         j = builder.add_joint_prismatic(
             hand, finger, parent_xform=wp.transform(wp.vec3(0.0, 0.0, FINGER_JOINT_OFFSET), wp.quat_identity()),
             axis=(0.0, sign, 0.0), limit_lower=0.0, limit_upper=FINGER_TRAVEL,
-            target_ke=config.finger_ke, target_kd=config.finger_kd, armature=0.01,
+            target_ke=config.finger_ke, target_kd=config.finger_kd, armature=config.finger_armature,
             effort_limit=config.finger_force_limit, velocity_limit=0.2,
             actuator_mode=newton.JointTargetMode.POSITION, target_q=joint_q[7],
-            label=f"{prefix}/{side}_finger_joint",
+            label=f"{prefix}/{side}_finger_joint", custom_attributes=HARD_LIMITS,
         )
         # Finger body (visual) and the pad whose inner face sits on the finger's joint plane.
         shapes.append(builder.add_shape_box(finger, xform=wp.transform(wp.vec3(0.0, sign * 0.012, 0.022), wp.quat_identity()),

@@ -24,8 +24,9 @@ from .panda import PandaConfig, PandaIndices, add_panda
 
 NUM_ARMS = 2
 
-READY_Q = (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, math.pi / 4, 0.04)
-"""Ready pose: 7 arm angles [rad] (hand pointing down over the table) and finger coordinate [m]."""
+READY_Q = (0.0, -0.1289, 0.0, -2.5263, 0.0, 2.3974, math.pi / 4, 0.04)
+"""Ready pose: 7 arm angles [rad] and finger coordinate [m]. The TCP points down 0.22 m above
+the table top, 0.45 m in front of the base, fingers open and closing across the gap (x)."""
 
 
 @dataclass(frozen=True)
@@ -230,8 +231,8 @@ def build_scene(num_worlds: int, config: SceneConfig | None = None, device: str 
 def resting_block_poses(config: SceneConfig, count: int, gap: float | None = None) -> np.ndarray:
     """(count, 7) poses (x, y, z, qx, qy, qz, qw) of blocks lying flat in rows on the two tables.
 
-    Blocks alternate between arm 0's and arm 1's table; within a table they lie side by side
-    along y with the long side along x, 8 cm apart, the two tables mirror images. A fixed layout for benchmarks and demos;
+    Blocks alternate between arm 0's and arm 1's table; on a table they lie side by side along
+    x, 8 cm apart, long side along y, the two tables mirror images. A fixed layout for benchmarks and demos;
     the env samples random ones.
     """
     if not 0 <= count <= config.max_objects:
@@ -239,9 +240,10 @@ def resting_block_poses(config: SceneConfig, count: int, gap: float | None = Non
     poses = np.zeros((count, 7), dtype=np.float32)
     for i in range(count):
         arm, row = i % NUM_ARMS, i // NUM_ARMS
-        poses[i, 0] = config.table_centre_x(arm, gap)
-        # Arm 1's rows are the mirror image of arm 0's (180 degrees about z).
-        poses[i, 1] = (1.0 if arm == 0 else -1.0) * (row - 0.5 * (config.max_objects // NUM_ARMS - 1)) * 0.08
+        # Long side along y so the fingers, closing along x, grip across the 4 cm side;
+        # arm 1's rows are the mirror image of arm 0's (180 degrees about z).
+        sign = 1.0 if arm == 0 else -1.0
+        poses[i, 0] = config.table_centre_x(arm, gap) + sign * (row - 0.5 * (config.max_objects // NUM_ARMS - 1)) * 0.08
         poses[i, 2] = config.table_top + 0.5 * config.object_size[1] + 1e-3
-        poses[i, 6] = 1.0
+        poses[i, 5:7] = (math.sin(math.pi / 4), math.cos(math.pi / 4))
     return poses

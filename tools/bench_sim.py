@@ -29,17 +29,7 @@ from scenes.scene import SceneConfig, build_scene, resting_block_poses
 def make_sim(num_worlds: int, objects: int, device: str, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> Simulation:
     """A simulation of ``num_worlds`` worlds with ``objects`` blocks resting on the tables."""
     sim = Simulation(build_scene(num_worlds, scene_cfg, device), sim_cfg)
-    idx = sim.scene.indices
-    active = np.zeros((num_worlds, scene_cfg.max_objects), dtype=np.int32)
-    active[:, :objects] = 1
-    sim.object_active.assign(active)
-    q = sim.state_0.joint_q.numpy()
-    starts = idx.object_q_start.numpy()[:, :objects]
-    poses = resting_block_poses(scene_cfg, objects)
-    for k in range(objects):
-        q[starts[:, k][:, None] + np.arange(7)[None, :]] = poses[k]
-    sim.state_0.joint_q.assign(q)
-    sim.forward_kinematics()
+    sim.place_blocks(resting_block_poses(scene_cfg, objects))
     return sim
 
 

@@ -258,26 +258,6 @@ def write_stage(model: newton.Model, body_ids: np.ndarray, frames: np.ndarray, p
     return sum(1 for _ in stage.Traverse())
 
 
-def place_blocks(sim: Simulation, count: int):
-    """Put blocks 0..count-1 of every world in play, lying flat on the tables at rest; park the others."""
-    cfg, idx = sim.scene.config, sim.scene.indices
-    poses = resting_block_poses(cfg, count)
-    q = sim.state_0.joint_q.numpy()
-    qd = sim.state_0.joint_qd.numpy()
-    q_start, dof_start = idx.object_q_start.numpy(), idx.object_dof_start.numpy()
-    for w in range(sim.num_worlds):
-        for k in range(count):
-            q[q_start[w, k]:q_start[w, k] + 7] = poses[k]
-            qd[dof_start[w, k]:dof_start[w, k] + 6] = 0.0
-    active = np.zeros((sim.num_worlds, idx.max_objects), dtype=np.int32)
-    active[:, :count] = 1
-    sim.state_0.joint_q.assign(q)
-    sim.state_0.joint_qd.assign(qd)
-    sim.object_active.assign(active)
-    sim.hold_parked_objects()
-    sim.forward_kinematics()
-
-
 def _parse_worlds(text: str | None, num_worlds: int) -> list[int]:
     if text is None or text.strip().lower() == "all":
         return list(range(num_worlds))
@@ -315,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     scene = build_scene(args.num_envs, scene_config, device=device)
     sim_config = SimConfig()
     sim = Simulation(scene, sim_config)
-    place_blocks(sim, args.objects)
+    sim.place_blocks(resting_block_poses(sim.scene.config, args.objects))
     recorder = UsdRecorder(sim.model, worlds, fps=1.0 / sim_config.control_dt)
     recorder.record(sim.state_0)
     steps = max(1, round(args.seconds / sim_config.control_dt))

@@ -1,0 +1,79 @@
+"""Host-side wrapper of the TCP kinematics kernels: forward kinematics and DLS IK per arm."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import warp as wp
+
+from kernels.ik import compute_tcp_pose, solve_tcp_ik
+from scenes.panda import FLANGE_D, HAND_YAW, JOINT_LOWER, JOINT_UPPER, JOINT_VELOCITY_LIMIT, PANDA_DH, TCP_OFFSET
+from scenes.scene import NUM_ARMS
+
+from .sim import Simulation
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    damping: float = 0.05
+    """DLS damping lambda (paper's reference code: 0.05)."""
+    iterations: int = 4
+    """DLS steps per control step, each from the previous estimate."""
+
+    def __post_init__(self):
+        if self.damping <= 0.0:
+            raise ValueError(f"IKConfig.damping must be > 0, got {self.damping}")
+        if not 1 <= self.iterations <= 32:
+            raise ValueError(f"IKConfig.iterations must be in [1, 32], got {self.iterations}")
+
+
+class ArmIK:
+    """TCP forward kinematics and damped-least-squares IK for both arms of every world."""
+
+    def __init__(self, sim: Simulation, config: IKConfig | None = None):
+        self.sim = sim
+        self.config = config or IKConfig()
+        dev = sim.device
+        self.dh = wp.array([wp.vec3(*row) for row in PANDA_DH], dtype=wp.vec3, device=dev)
+        self.joint_lower = wp.array(JOINT_LOWER, dtype=wp.float32, device=dev)
+        self.joint_upper = wp.array(JOINT_UPPER, dtype=wp.float32, device=dev)
+        self.max_joint_step = wp.array([v * sim.config.control_dt for v in JOINT_VELOCITY_LIMIT], dtype=wp.float32, device=dev)
+        self.tcp_in_link7 = wp.transform(
+            wp.vec3(0.0, 0.0, FLANGE_D + TCP_OFFSET), wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), HAND_YAW)
+        )
+        self.tcp_pose = wp.zeros((sim.num_worlds, NUM_ARMS), dtype=wp.transform, device=dev)
+        """(N, 2) TCP pose of each arm, written by :meth:`forward`."""
+
+    def forward(self, joint_q: wp.array | None = None) -> wp.array:
+        """TCP poses from joint angles (default: the current state); returns ``self.tcp_pose``."""
+        idx = self.sim.scene.indices
+        wp.launch(
+            compute_tcp_pose,
+            dim=(self.sim.num_worlds, NUM_ARMS),
+            inputs=[joint_q if joint_q is not None else self.sim.state_0.joint_q, idx.arm_q_start,
+                    idx.arm_root_joint, self.sim.model.joint_X_p, self.dh, self.tcp_in_link7],
+            outputs=[self.tcp_pose],
+            device=self.sim.device,
+        )
+        return self.tcp_pose
+
+    def solve(self, target_pos: wp.array, target_rot: wp.array):
+        """Write arm joint targets (``control.joint_target_q``) reaching the TCP targets (N, 2)."""
+        idx = self.sim.scene.indices
+        wp.launch(
+            solve_tcp_ik,
+            dim=(self.sim.num_worlds, NUM_ARMS),
+            inputs=[self.sim.state_0.joint_q, idx.arm_q_start, idx.arm_root_joint, self.sim.model.joint_X_p,
+                    target_pos, target_rot, self.dh, self.tcp_in_link7, self.joint_lower, self.joint_upper,
+                    self.max_joint_step, self.config.damping, self.config.iterations],
+            outputs=[self.sim.control.joint_target_q],
+            device=self.sim.device,
+        )
+
+
+def down_rotation_in_base() -> wp.quat:
+    """TCP orientation, in the arm's base frame, that points the hand down with the fingers
+    closing along the base frame's y axis (across the gap for the default mounting)."""
+    # z_tcp = -z_base; x_tcp = +x_base (forward); y_tcp = -y_base.
+    return wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi)

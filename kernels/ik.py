@@ -1,0 +1,170 @@
+"""Batched damped-least-squares IK for the Pandas' tool centre point, one thread per arm.
+
+Forward kinematics and the geometric Jacobian come from the modified-DH table (the same
+table the model is built from), so no full-model Jacobian is needed. Each thread starts at
+the arm's current joint angles and takes a few DLS steps towards the TCP target (position
+and orientation), then writes joint position targets clipped to the joint limits.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+mat73 = wp.types.matrix(shape=(7, 3), dtype=wp.float32)
+mat67 = wp.types.matrix(shape=(6, 7), dtype=wp.float32)
+mat66 = wp.types.matrix(shape=(6, 6), dtype=wp.float32)
+vec6 = wp.types.vector(length=6, dtype=wp.float32)
+vec7 = wp.types.vector(length=7, dtype=wp.float32)
+
+
+@wp.func
+def dh_step(a: float, d: float, alpha: float, theta: float) -> wp.transform:
+    """Modified-DH link transform RotX(alpha) TransX(a) RotZ(theta) TransZ(d)."""
+    qa = wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), alpha)
+    qt = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), theta)
+    p = wp.vec3(a, 0.0, 0.0) + wp.quat_rotate(qa, wp.vec3(0.0, 0.0, d))
+    return wp.transform(p, qa * qt)
+
+
+@wp.func
+def panda_tcp(base: wp.transform, q: vec7, dh: wp.array[wp.vec3], tcp_in_link7: wp.transform) -> wp.transform:
+    """World pose of the TCP for joint angles ``q``."""
+    X = base
+    for i in range(7):
+        row = dh[i]
+        X = X * dh_step(row[0], row[1], row[2], q[i])
+    return X * tcp_in_link7
+
+
+@wp.func
+def orientation_error(target: wp.quat, current: wp.quat) -> wp.vec3:
+    """Rotation vector (small-angle: 2 * vector part) taking ``current`` to ``target``."""
+    e = target * wp.quat_inverse(current)
+    s = wp.where(e[3] < 0.0, -1.0, 1.0)
+    return wp.vec3(2.0 * s * e[0], 2.0 * s * e[1], 2.0 * s * e[2])
+
+
+@wp.func
+def solve_spd6(A: mat66, b: vec6) -> vec6:
+    """Solve A x = b for a symmetric positive definite 6x6 A (Cholesky, unrolled by Warp)."""
+    L = mat66()
+    for j in range(6):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        L[j, j] = wp.sqrt(wp.max(s, 1.0e-12))
+        for i in range(j + 1, 6):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    y = vec6()
+    for i in range(6):
+        t = b[i]
+        for k in range(i):
+            t -= L[i, k] * y[k]
+        y[i] = t / L[i, i]
+    x = vec6()
+    for ii in range(6):
+        i = 5 - ii
+        t = y[i]
+        for k in range(i + 1, 6):
+            t -= L[k, i] * x[k]
+        x[i] = t / L[i, i]
+    return x
+
+
+@wp.func
+def dls_step(
+    base: wp.transform, q: vec7, dh: wp.array[wp.vec3], tcp_in_link7: wp.transform,
+    target_pos: wp.vec3, target_rot: wp.quat, damping: float,
+) -> vec7:
+    """One damped-least-squares joint update dq = J^T (J J^T + lambda^2 I)^-1 e."""
+    axes = mat73()
+    origins = mat73()
+    X = base
+    for i in range(7):
+        row = dh[i]
+        X = X * dh_step(row[0], row[1], row[2], q[i])
+        z = wp.transform_vector(X, wp.vec3(0.0, 0.0, 1.0))
+        p = wp.transform_get_translation(X)
+        for c in range(3):
+            axes[i, c] = z[c]
+            origins[i, c] = p[c]
+    tcp = X * tcp_in_link7
+    p_tcp = wp.transform_get_translation(tcp)
+    e_p = target_pos - p_tcp
+    e_o = orientation_error(target_rot, wp.transform_get_rotation(tcp))
+    J = mat67()
+    for i in range(7):
+        z = wp.vec3(axes[i, 0], axes[i, 1], axes[i, 2])
+        o = wp.vec3(origins[i, 0], origins[i, 1], origins[i, 2])
+        lin = wp.cross(z, p_tcp - o)
+        for c in range(3):
+            J[c, i] = lin[c]
+            J[c + 3, i] = z[c]
+    A = J * wp.transpose(J)
+    for c in range(6):
+        A[c, c] += damping * damping
+    e = vec6(e_p[0], e_p[1], e_p[2], e_o[0], e_o[1], e_o[2])
+    y = solve_spd6(A, e)
+    return wp.transpose(J) * y
+
+
+@wp.kernel
+def solve_tcp_ik(
+    joint_q: wp.array[wp.float32],  # model coordinates
+    arm_q_start: wp.array2d[wp.int32],  # (N, 2)
+    arm_root_joint: wp.array2d[wp.int32],  # (N, 2)
+    joint_X_p: wp.array[wp.transform],  # base pose of each arm = its root joint's parent frame
+    tcp_target_pos: wp.array2d[wp.vec3],  # (N, 2) world frame [m]
+    tcp_target_rot: wp.array2d[wp.quat],  # (N, 2) world frame
+    dh: wp.array[wp.vec3],  # (7,) modified DH rows (a, d, alpha)
+    tcp_in_link7: wp.transform,
+    joint_lower: wp.array[wp.float32],  # (7,)
+    joint_upper: wp.array[wp.float32],  # (7,)
+    max_joint_step: wp.array[wp.float32],  # (7,) velocity limit x control period [rad]
+    damping: float,
+    iterations: int,
+    # outputs
+    joint_target_q: wp.array[wp.float32],
+):
+    """One thread per (world, arm): joint targets that bring the TCP to its target pose.
+
+    Targets stay inside the joint limits and within one control period's travel at the
+    joint velocity limits of the current angles.
+    """
+    w, arm = wp.tid()
+    start = arm_q_start[w, arm]
+    base = joint_X_p[arm_root_joint[w, arm]]
+    q0 = vec7()
+    for i in range(7):
+        q0[i] = joint_q[start + i]
+    q = q0
+    for _it in range(iterations):
+        dq = dls_step(base, q, dh, tcp_in_link7, tcp_target_pos[w, arm], tcp_target_rot[w, arm], damping)
+        for i in range(7):
+            q[i] = wp.clamp(q[i] + dq[i], joint_lower[i], joint_upper[i])
+    for i in range(7):
+        step = wp.clamp(q[i] - q0[i], -max_joint_step[i], max_joint_step[i])
+        joint_target_q[start + i] = wp.clamp(q0[i] + step, joint_lower[i], joint_upper[i])
+
+
+@wp.kernel
+def compute_tcp_pose(
+    joint_q: wp.array[wp.float32],
+    arm_q_start: wp.array2d[wp.int32],  # (N, 2)
+    arm_root_joint: wp.array2d[wp.int32],  # (N, 2)
+    joint_X_p: wp.array[wp.transform],
+    dh: wp.array[wp.vec3],
+    tcp_in_link7: wp.transform,
+    # outputs
+    tcp_pose: wp.array2d[wp.transform],  # (N, 2) world frame
+):
+    """One thread per (world, arm): TCP pose from the arm's joint angles (DH forward kinematics)."""
+    w, arm = wp.tid()
+    start = arm_q_start[w, arm]
+    q = vec7()
+    for i in range(7):
+        q[i] = joint_q[start + i]
+    tcp_pose[w, arm] = panda_tcp(joint_X_p[arm_root_joint[w, arm]], q, dh, tcp_in_link7)
