@@ -48,6 +48,23 @@ def time_steps(sim: Simulation, steps: int, repeats: int, warmup: int) -> list[f
     return times
 
 
+def kernel_profile(sim: Simulation, steps: int, top: int = 15) -> list[tuple[str, float, int]]:
+    """Per-kernel GPU time over ``steps`` control steps of plain launches: (name, ms/step, launches/step)."""
+    wp.synchronize_device(sim.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    for _ in range(steps):
+        sim.simulate()
+    wp.synchronize_device(sim.device)
+    results = wp.timing_end()
+    totals: dict[str, list[float]] = {}
+    for r in results:
+        entry = totals.setdefault(r.name, [0.0, 0])
+        entry[0] += r.elapsed
+        entry[1] += 1
+    rows = sorted(((name, ms / steps, n // steps) for name, (ms, n) in totals.items()), key=lambda t: -t[1])
+    return rows[:top]
+
+
 def bench(num_worlds: int, args, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> dict:
     t0 = time.perf_counter()
     sim = make_sim(num_worlds, args.objects, args.device, sim_cfg, scene_cfg)
@@ -74,6 +91,12 @@ def bench(num_worlds: int, args, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> 
         "sim": asdict(sim_cfg),
         "link_collisions": scene_cfg.panda.link_collisions,
     }
+    if args.profile and wp.get_device(sim.device).is_cuda:
+        result["profile_ms_per_control_step"] = kernel_profile(sim, 2)
+        total = sum(ms for _, ms, _ in result["profile_ms_per_control_step"])
+        print(f"[bench_sim]   top kernels (ms per control step of {num_worlds} worlds, top total {total:.2f} ms):")
+        for name, ms, n in result["profile_ms_per_control_step"]:
+            print(f"[bench_sim]     {ms:8.3f} ms  x{n:<4d} {name}")
     if wp.get_device(sim.device).is_cuda:
         result["gpu_mem_gb"] = wp.get_mempool_used_mem_current(sim.device) / 1e9 if hasattr(wp, "get_mempool_used_mem_current") else None
     return result
@@ -93,6 +116,7 @@ def main(argv=None):
     p.add_argument("--substeps", type=int, default=SimConfig.substeps)
     p.add_argument("--dt", type=float, default=SimConfig.dt)
     p.add_argument("--link-collisions", action="store_true", help="collide arm links too (slower)")
+    p.add_argument("--profile", action="store_true", help="also print per-kernel GPU time (CUDA only)")
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args(argv)
     args.device = resolve_device(args.device)
