@@ -74,6 +74,10 @@ class ArmIK:
 
 def down_rotation_in_base() -> wp.quat:
     """TCP orientation, in the arm's base frame, that points the hand down with the fingers
-    closing along the base frame's y axis (across the gap for the default mounting)."""
-    # z_tcp = -z_base; x_tcp = +x_base (forward); y_tcp = -y_base.
-    return wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), math.pi)
+    closing along the base's forward axis (along the tables, y, for the default mounting).
+
+    Blocks then lie, and are handed over, with their 20 cm side across the gap: a block held
+    at one end reaches over the gap to the other arm. Columns: x_tcp = y_base,
+    y_tcp = x_base, z_tcp = -z_base (a half turn about (1, 1, 0) / sqrt 2).
+    """
+    return wp.quat(math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0)

@@ -24,9 +24,9 @@ from .panda import PandaConfig, PandaIndices, add_panda
 
 NUM_ARMS = 2
 
-READY_Q = (0.0, -0.1289, 0.0, -2.5263, 0.0, 2.3974, math.pi / 4, 0.04)
+READY_Q = (0.0, -0.1289, 0.0, -2.5263, 0.0, 2.3974, -math.pi / 4, 0.04)
 """Ready pose: 7 arm angles [rad] and finger coordinate [m]. The TCP points down 0.22 m above
-the table top, 0.45 m in front of the base, fingers open and closing across the gap (x)."""
+the table top, 0.45 m in front of the base, fingers open and closing along the tables (y)."""
 
 
 @dataclass(frozen=True)
@@ -232,7 +232,7 @@ def resting_block_poses(config: SceneConfig, count: int, gap: float | None = Non
     """(count, 7) poses (x, y, z, qx, qy, qz, qw) of blocks lying flat in rows on the two tables.
 
     Blocks alternate between arm 0's and arm 1's table; on a table they lie side by side along
-    x, 8 cm apart, long side along y, the two tables mirror images. A fixed layout for benchmarks and demos;
+    y, 8 cm apart, long side along x (across the gap), the two tables mirror images. A fixed layout for benchmarks and demos;
     the env samples random ones.
     """
     if not 0 <= count <= config.max_objects:
@@ -240,10 +240,11 @@ def resting_block_poses(config: SceneConfig, count: int, gap: float | None = Non
     poses = np.zeros((count, 7), dtype=np.float32)
     for i in range(count):
         arm, row = i % NUM_ARMS, i // NUM_ARMS
-        # Long side along y so the fingers, closing along x, grip across the 4 cm side;
+        # Long side along x (across the gap), as the hands grip and hand over blocks;
         # arm 1's rows are the mirror image of arm 0's (180 degrees about z).
         sign = 1.0 if arm == 0 else -1.0
-        poses[i, 0] = config.table_centre_x(arm, gap) + sign * (row - 0.5 * (config.max_objects // NUM_ARMS - 1)) * 0.08
+        poses[i, 0] = config.table_centre_x(arm, gap)
+        poses[i, 1] = sign * (row - 0.5 * (config.max_objects // NUM_ARMS - 1)) * 0.08
         poses[i, 2] = config.table_top + 0.5 * config.object_size[1] + 1e-3
-        poses[i, 5:7] = (math.sin(math.pi / 4), math.cos(math.pi / 4))
+        poses[i, 6] = 1.0
     return poses
