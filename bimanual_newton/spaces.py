@@ -14,7 +14,8 @@ Per world (K = ``SceneConfig.max_objects`` object slots):
 - ``tokens``  (K, TOKEN_DIM): per slot [robot.flatten() (14), objects[k] (7), goals[k] (3)];
   the object-centric networks' input, one token per object.
 - ``policy``  (POLICY_DIM(K),): [robot.flatten() (14), objects.flatten() (7K), goals.flatten() (3K)].
-- actions (8,): per arm [dx, dy, dz, finger] in [-1, 1]; arm 0 first. finger -1 closes, +1 opens.
+- actions (8,): per arm [dx, dy, dz, finger] in [-1, 1]; arm 0 first; the TCP displacement
+  (dx, dy, dz) is in the scene frame (so M negates dx, dy); finger -1 closes, +1 opens.
 """
 
 from __future__ import annotations

@@ -48,6 +48,8 @@ JOINT_VELOCITY_LIMIT = (2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100)
 """Joint velocity limits [rad/s] (datasheet)."""
 JOINT_EFFORT_LIMIT = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 """Joint torque limits [N m] (datasheet)."""
+PAD_HALF_HEIGHT = 0.012
+"""Half height of a finger pad along the hand axis [m]; the pads are centred on the TCP."""
 FINGER_TRAVEL = 0.04
 """Travel of each finger [m]; the opening width is twice the finger coordinate."""
 
@@ -274,7 +276,7 @@ def add_panda(
         shapes.append(builder.add_shape_box(finger, xform=wp.transform(wp.vec3(0.0, sign * 0.012, 0.022), wp.quat_identity()),
                                             hx=0.01, hy=0.008, hz=0.022, cfg=visual, label=f"{prefix}/{side}_finger_vis"))
         shapes.append(builder.add_shape_box(finger, xform=wp.transform(wp.vec3(0.0, sign * 0.005, TCP_OFFSET - FINGER_JOINT_OFFSET), wp.quat_identity()),
-                                            hx=0.0105, hy=0.005, hz=0.012, cfg=pad_cfg, label=f"{prefix}/{side}_pad",
+                                            hx=0.0105, hy=0.005, hz=PAD_HALF_HEIGHT, cfg=pad_cfg, label=f"{prefix}/{side}_pad",
                                             custom_attributes=pad_attrs))
         bodies.append(finger)
         joints.append(j)

@@ -1,0 +1,74 @@
+"""Policy actions to TCP targets and finger commands, one thread per arm."""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+@wp.func
+def arm_sign(arm: int) -> float:
+    """-1 for arm 0 (table at -x), +1 for arm 1."""
+    return wp.where(arm == 0, -1.0, 1.0)
+
+
+@wp.func
+def workspace_point(arm: int, gap: float, table_width: float, table_top: float, u: wp.vec3) -> wp.vec3:
+    """World point of arm-local workspace coordinates ``u`` = (towards the gap, along the table
+    as seen by that arm, height above the table top); arm 1's frame is arm 0's turned by 180 degrees."""
+    s = arm_sign(arm)
+    table_x = s * (0.5 * gap + 0.5 * table_width)
+    return wp.vec3(table_x - s * u[0], -s * u[1], table_top + u[2])
+
+
+@wp.kernel
+def apply_actions(
+    actions: wp.array2d[wp.float32],  # (N, 8) [dx, dy, dz, finger] per arm, in [-1, 1]
+    tcp_pose: wp.array2d[wp.transform],  # (N, 2) measured TCP pose (world)
+    table_gap: wp.array[wp.float32],  # (N,)
+    arm_q_start: wp.array2d[wp.int32],  # (N, 2)
+    max_step: float,  # TCP displacement of a full action [m]
+    filter_weight: float,  # weight of the new target in the low-pass filter
+    workspace_lo: wp.vec3,  # arm-local workspace box (see workspace_point)
+    workspace_hi: wp.vec3,
+    table_width: float,
+    table_top: float,
+    finger_travel: float,
+    # outputs
+    tcp_target: wp.array2d[wp.vec3],  # (N, 2) filtered, clipped TCP target (also its own filter state)
+    joint_target_q: wp.array[wp.float32],  # finger targets written
+):
+    """One thread per (world, arm): TCP target = TCP + a * step, low-pass filtered, clipped to the workspace."""
+    w, arm = wp.tid()
+    a0 = arm * 4
+    delta = wp.vec3(
+        wp.clamp(actions[w, a0 + 0], -1.0, 1.0),
+        wp.clamp(actions[w, a0 + 1], -1.0, 1.0),
+        wp.clamp(actions[w, a0 + 2], -1.0, 1.0),
+    )
+    raw = wp.transform_get_translation(tcp_pose[w, arm]) + delta * max_step
+    filtered = filter_weight * raw + (1.0 - filter_weight) * tcp_target[w, arm]
+    lo = workspace_point(arm, table_gap[w], table_width, table_top, workspace_lo)
+    hi = workspace_point(arm, table_gap[w], table_width, table_top, workspace_hi)
+    tcp_target[w, arm] = wp.vec3(
+        wp.clamp(filtered[0], wp.min(lo[0], hi[0]), wp.max(lo[0], hi[0])),
+        wp.clamp(filtered[1], wp.min(lo[1], hi[1]), wp.max(lo[1], hi[1])),
+        wp.clamp(filtered[2], wp.min(lo[2], hi[2]), wp.max(lo[2], hi[2])),
+    )
+    # Finger command: -1 closes, +1 opens fully; each finger travels half the opening.
+    finger = 0.5 * (wp.clamp(actions[w, a0 + 3], -1.0, 1.0) + 1.0) * finger_travel
+    start = arm_q_start[w, arm]
+    joint_target_q[start + 7] = finger
+    joint_target_q[start + 8] = finger
+
+
+@wp.kernel
+def set_target_rotation(
+    joint_X_p: wp.array[wp.transform],
+    arm_root_joint: wp.array2d[wp.int32],  # (N, 2)
+    rot_in_base: wp.quat,
+    # outputs
+    tcp_target_rot: wp.array2d[wp.quat],  # (N, 2)
+):
+    """One thread per (world, arm): the held TCP orientation (pointing down) in the world frame."""
+    w, arm = wp.tid()
+    tcp_target_rot[w, arm] = wp.transform_get_rotation(joint_X_p[arm_root_joint[w, arm]]) * rot_in_base

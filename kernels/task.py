@@ -1,0 +1,103 @@
+"""Sparse object-level reward, success and episode ends, one thread per world."""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+@wp.kernel
+def evaluate_task(
+    joint_q: wp.array[wp.float32],
+    object_q_start: wp.array2d[wp.int32],  # (N, K)
+    object_active: wp.array2d[wp.int32],  # (N, K)
+    goals: wp.array2d[wp.vec3],  # (N, K) world frame
+    num_objects: wp.array[wp.int32],  # (N,)
+    tcp_pose: wp.array2d[wp.transform],  # (N, 2)
+    success_distance: float,
+    steps_per_object: int,
+    steps_after_success: int,
+    idle_steps: int,
+    idle_motion: float,
+    fall_z: float,  # an object below this height fell off [m]
+    table_hit_z: float,  # a TCP below this height means the pads hit the table [m]
+    # in/out episode counters
+    episode_step: wp.array[wp.int32],  # (N,)
+    success_steps: wp.array[wp.int32],  # (N,) consecutive successful steps
+    idle_count: wp.array[wp.int32],  # (N,)
+    last_object_pos: wp.array2d[wp.vec3],  # (N, K)
+    # outputs
+    reward: wp.array[wp.float32],  # (N,)
+    success: wp.array[wp.bool],  # (N,)
+    terminated: wp.array[wp.bool],  # (N,)
+    truncated: wp.array[wp.bool],  # (N,)
+    done: wp.array[wp.int32],  # (N,) 1: reset this world now
+    episode_length: wp.array[wp.int32],  # (N,) steps in the episode so far, including this one
+):
+    """One thread per world: r = -#(objects farther than d_eps from their goal) / m, and episode ends.
+
+    Only success terminates (the goal state is absorbing, reward 0 from there on). Time limit,
+    idling, a fallen object and a pad on the table truncate: their value is not zero, so the
+    learner bootstraps through them and gains nothing by ending an episode on purpose.
+    """
+    w = wp.tid()
+    num_slots = object_q_start.shape[1]
+    far = int(0)
+    moved = float(0.0)
+    fell = bool(False)
+    for k in range(num_slots):
+        if object_active[w, k] != 0:
+            q0 = object_q_start[w, k]
+            p = wp.vec3(joint_q[q0 + 0], joint_q[q0 + 1], joint_q[q0 + 2])
+            if wp.length(p - goals[w, k]) > success_distance:
+                far += 1
+            moved = wp.max(moved, wp.length(p - last_object_pos[w, k]))
+            last_object_pos[w, k] = p
+            if p[2] < fall_z:
+                fell = True
+    m = wp.max(num_objects[w], 1)
+    reward[w] = -float(far) / float(m)
+    ok = far == 0
+    success[w] = ok
+    step = episode_step[w] + 1
+    episode_step[w] = step
+    episode_length[w] = step
+    if ok:
+        success_steps[w] = success_steps[w] + 1
+    else:
+        success_steps[w] = 0
+    if moved < idle_motion:
+        idle_count[w] = idle_count[w] + 1
+    else:
+        idle_count[w] = 0
+    hit = bool(False)
+    for arm in range(2):
+        if wp.transform_get_translation(tcp_pose[w, arm])[2] < table_hit_z:
+            hit = True
+    term = ok and success_steps[w] > steps_after_success
+    trunc = (not term) and (step >= steps_per_object * m or idle_count[w] >= idle_steps or fell or hit)
+    terminated[w] = term
+    truncated[w] = trunc
+    done[w] = wp.where(term or trunc, 1, 0)
+
+
+@wp.kernel
+def begin_episodes(
+    reset_mask: wp.array[wp.int32],  # (N,)
+    joint_q: wp.array[wp.float32],
+    object_q_start: wp.array2d[wp.int32],  # (N, K)
+    # outputs
+    episode_step: wp.array[wp.int32],  # (N,)
+    success_steps: wp.array[wp.int32],  # (N,)
+    idle_count: wp.array[wp.int32],  # (N,)
+    last_object_pos: wp.array2d[wp.vec3],  # (N, K)
+):
+    """One thread per world: zero the episode counters of a freshly reset world."""
+    w = wp.tid()
+    if reset_mask[w] == 0:
+        return
+    episode_step[w] = 0
+    success_steps[w] = 0
+    idle_count[w] = 0
+    for k in range(object_q_start.shape[1]):
+        q0 = object_q_start[w, k]
+        last_object_pos[w, k] = wp.vec3(joint_q[q0 + 0], joint_q[q0 + 1], joint_q[q0 + 2])

@@ -1,0 +1,344 @@
+"""Episode sampling (kernels.reset) and curriculum rules (kernels.curriculum) on the CPU.
+
+Kernels only: a scene supplies index maps and state/control buffers; no solver is built and
+nothing is stepped. Statistical checks use a 4-sigma binomial band.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import warp as wp
+
+import kernels.curriculum as cur
+import kernels.reset as reset
+from bimanual_newton.config import CurriculumConfig, TaskConfig
+from scenes.panda import FLANGE_D, HAND_YAW, PANDA_DH, TCP_OFFSET
+from scenes.scene import READY_Q, SceneConfig, arm_base_xform, build_scene
+
+from .test_panda import _pose_matrix, numpy_tcp
+
+N = 256
+SCENE = SceneConfig()
+K = SCENE.max_objects
+L, W, H = reset.block_extent(SCENE)  # 0.20 long (body x), 0.04 wide, 0.04 high
+REST_Z = SCENE.table_top + 0.5 * H
+
+
+class Harness:
+    """The buffers sample_episodes writes, on a fresh scene; ``reset`` returns them as numpy."""
+
+    def __init__(self, scene):
+        self.scene = scene
+        dev = scene.model.device
+        z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
+        self.sim = SimpleNamespace(
+            scene=scene, table_gap=z(N, wp.float32), base_offset=z((N, 2), wp.vec3), object_active=z((N, K), wp.int32),
+            park_position=wp.array([SCENE.park_position(s) for s in range(K)], dtype=wp.vec3, device=dev),
+            state_0=scene.model.state(), control=scene.model.control(),
+        )
+        self.ik = SimpleNamespace(
+            dh=wp.array([wp.vec3(*r) for r in PANDA_DH], dtype=wp.vec3, device=dev),
+            tcp_in_link7=wp.transform(wp.vec3(0.0, 0.0, FLANGE_D + TCP_OFFSET),
+                                      wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), HAND_YAW)),
+        )
+        self.ready_q = wp.array(READY_Q, dtype=wp.float32, device=dev)
+        self.episode_index = z(N, wp.int32)
+        self.out = {name: z(shape, dtype) for name, shape, dtype in [
+            ("goals", (N, K), wp.vec3), ("num_objects", N, wp.int32), ("num_handovers", N, wp.int32),
+            ("object_table", (N, K), wp.int32), ("goal_table", (N, K), wp.int32)]}
+
+    def reset(self, curriculum=(0.1, 0.2, 1.0), task=None, seed=0, mask=None):
+        dev = self.scene.model.device
+        mask = wp.array(np.ones(N, np.int32) if mask is None else mask.astype(np.int32), dtype=wp.int32, device=dev)
+        reset.sample_episodes(
+            reset_mask=mask, seed=seed, episode_index=self.episode_index,
+            curriculum=wp.array(curriculum, dtype=wp.float32, device=dev), task=task or TaskConfig(),
+            curriculum_config=CurriculumConfig(), scene=SCENE, sim=self.sim, ik=self.ik, ready_q=self.ready_q,
+            **self.out,
+        )
+        return self.read()
+
+    def read(self):
+        s = self.sim
+        r = {k: v.numpy().copy() for k, v in self.out.items()}
+        r.update(table_gap=s.table_gap.numpy().copy(), base_offset=s.base_offset.numpy().copy(),
+                 object_active=s.object_active.numpy().copy(), episode_index=self.episode_index.numpy().copy(),
+                 joint_q=s.state_0.joint_q.numpy().copy(), joint_qd=s.state_0.joint_qd.numpy().copy(),
+                 joint_target_q=s.control.joint_target_q.numpy().copy())
+        idx = self.scene.indices
+        r["pose"] = r["joint_q"][idx.object_q_start.numpy()[..., None] + np.arange(7)]  # (N, K, 7)
+        return r
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene(N, SCENE, device="cpu")
+
+
+@pytest.fixture
+def harness(scene):
+    return Harness(scene)
+
+
+def table_x(table, gap):
+    return np.where(np.asarray(table) == 0, -1.0, 1.0) * (0.5 * gap + 0.5 * SCENE.table_size[0])
+
+
+def within_band(count, trials, p, sigmas=4.0):
+    return abs(count - p * trials) <= sigmas * math.sqrt(trials * p * (1 - p)) + 1e-9
+
+
+def rectangles_overlap(c0, yaw0, c1, yaw1, half=(0.5 * L, 0.5 * W)):
+    """Separating-axis test for two rotated rectangles in the plane."""
+    axes = [np.array([math.cos(a), math.sin(a)]) for a in (yaw0, yaw0 + math.pi / 2, yaw1, yaw1 + math.pi / 2)]
+    d = np.asarray(c1) - np.asarray(c0)
+    for ax in axes:
+        r0 = sum(h * abs(np.dot(ax, [math.cos(yaw0 + i * math.pi / 2), math.sin(yaw0 + i * math.pi / 2)])) for i, h in enumerate(half))
+        r1 = sum(h * abs(np.dot(ax, [math.cos(yaw1 + i * math.pi / 2), math.sin(yaw1 + i * math.pi / 2)])) for i, h in enumerate(half))
+        if abs(np.dot(ax, d)) >= r0 + r1:
+            return False
+    return True
+
+
+def yaw_of(quat):
+    return 2.0 * np.arctan2(quat[..., 2], quat[..., 3])
+
+
+# --- goal statistics -------------------------------------------------------------------
+@pytest.mark.parametrize("p", [0.2, 0.8])
+def test_opposite_and_air_goal_fractions(harness, p):
+    opposite = air = local = trials = 0
+    for _ in range(8):  # 8 resets x 256 worlds x 3 objects = 6144 goals
+        r = harness.reset(curriculum=(0.1, p, 3.0))
+        assert (r["num_objects"] == 3).all()
+        active = r["object_active"] == 1
+        handover = (r["goal_table"] != r["object_table"]) & active
+        in_air = r["goals"][..., 2] > REST_Z + 1e-6
+        assert np.allclose(r["goals"][handover][:, 2], REST_Z), "handover goals rest on the table"
+        assert (r["num_handovers"] == handover.sum(1)).all()
+        opposite += handover.sum()
+        trials += active.sum()
+        local += (active & ~handover).sum()
+        air += (active & ~handover & in_air).sum()
+    assert within_band(opposite, trials, p), (opposite, trials, p)
+    assert within_band(air, local, TaskConfig().air_goal_prob), (air, local)
+
+
+def test_object_count_distribution(harness):
+    threes = 0
+    for _ in range(6):
+        n = harness.reset(curriculum=(0.1, 0.2, 2.3))["num_objects"]
+        assert set(np.unique(n)) <= {2, 3}
+        threes += (n == 3).sum()
+    assert within_band(threes, 6 * N, 0.3), threes
+
+
+def test_draws_are_independent(harness):
+    """Start tables are fair coins, independent between objects; arms and blocks get their own draws."""
+    tables, offsets, yaws = [], [], []
+    for _ in range(4):
+        r = harness.reset(curriculum=(0.1, 0.5, 8.0))  # 8 blocks: no table is ever full (12 slots)
+        tables.append(r["object_table"])
+        offsets.append(r["base_offset"].reshape(N, 6))
+        yaws.append(yaw_of(r["pose"][..., 3:7]))
+    t, off, yaw = np.concatenate(tables), np.concatenate(offsets), np.concatenate(yaws)
+    assert within_band((t == 0).sum(), t.size, 0.5)
+    assert within_band((t[:, 1:] == t[:, :-1]).sum(), t[:, 1:].size, 0.5)
+    corr = np.corrcoef(off.T)[~np.eye(6, dtype=bool)]
+    assert np.abs(corr).max() < 4.0 / math.sqrt(len(off)), corr
+    assert np.abs(np.corrcoef(yaw[:, 0], yaw[:, 1])[0, 1]) < 4.0 / math.sqrt(len(yaw))
+
+
+# --- determinism -----------------------------------------------------------------------
+def test_same_seed_same_episodes(scene):
+    a, b, c = Harness(scene), Harness(scene), Harness(scene)
+    for _ in range(2):
+        ra, rb, rc = (h.reset(curriculum=(0.1, 0.5, 4.5), seed=s) for h, s in ((a, 7), (b, 7), (c, 8)))
+    for key in ra:
+        assert np.array_equal(ra[key], rb[key]), key
+    assert not np.array_equal(ra["pose"], rc["pose"]) and not np.array_equal(ra["goals"], rc["goals"])
+
+
+def test_masked_reset_leaves_other_worlds_untouched(scene):
+    a, b = Harness(scene), Harness(scene)
+    first = a.reset(curriculum=(0.1, 0.5, 4.5))
+    b.reset(curriculum=(0.1, 0.5, 4.5))
+    mask = np.zeros(N, bool)
+    mask[::3] = True
+    after = a.reset(curriculum=(0.1, 0.5, 4.5), mask=mask)
+    both = b.reset(curriculum=(0.1, 0.5, 4.5))  # every world's 2nd episode
+    coords = scene.model.joint_coord_count // N
+    dofs = scene.model.joint_dof_count // N
+    for key in after:
+        per = {"joint_q": coords, "joint_target_q": coords, "joint_qd": dofs}.get(key)
+        x0, x1, x2 = (r[key].reshape(N, -1) if per else r[key] for r in (first, after, both))
+        assert np.array_equal(x1[~mask], x0[~mask]), key  # untouched
+        assert np.array_equal(x1[mask], x2[mask]), key  # episode k of world w depends on (seed, w, k) only
+    assert (after["episode_index"] == np.where(mask, 2, 1)).all()
+
+
+# --- geometry --------------------------------------------------------------------------
+@pytest.mark.parametrize("count", [1.0, 3.5, 8.0])
+def test_block_and_goal_geometry(harness, count):
+    task, cfg = TaskConfig(), CurriculumConfig()
+    idx = harness.scene.indices
+    for _ in range(2):
+        r = harness.reset(curriculum=(0.15, 0.5, count), task=task)
+        gap = r["table_gap"]
+        assert ((gap >= 0.15) & (gap <= 0.15 + cfg.gap_jitter + 1e-7)).all()
+        off = r["base_offset"]
+        assert (np.abs(off[..., :2]) <= task.base_position_noise + 1e-7).all()
+        assert (np.abs(off[..., 2]) <= task.base_yaw_noise + 1e-7).all()
+        for w in range(N):
+            n = r["num_objects"][w]
+            assert r["object_active"][w].tolist() == [1] * n + [0] * (K - n)
+            pose, goal, t, g = r["pose"][w], r["goals"][w], r["object_table"][w], r["goal_table"][w]
+            for k in range(n, K):  # parked
+                assert np.allclose(pose[k], [*SCENE.park_position(k), 0, 0, 0, 1]) and np.allclose(goal[k], SCENE.park_position(k))
+                assert t[k] == -1 and g[k] == -1
+            assert r["num_handovers"][w] == (t[:n] != g[:n]).sum()
+            dx = pose[:n, 0] - table_x(t[:n], gap[w])
+            assert (np.abs(dx) <= 0.5 * task.object_region[0] + 1e-5).all() and (np.abs(pose[:n, 1]) <= 0.5 * task.object_region[1] + 1e-5).all()
+            assert np.allclose(pose[:n, 2], REST_Z) and np.allclose(pose[:n, 3:5], 0.0)
+            yaw = yaw_of(pose[:n, 3:7])
+            assert (np.abs(yaw) <= task.object_yaw_noise + 1e-5).all()
+            gdx = goal[:n, 0] - table_x(g[:n], gap[w])
+            assert (np.abs(gdx) <= 0.5 * task.goal_region[0] + 1e-5).all() and (np.abs(goal[:n, 1]) <= 0.5 * task.goal_region[1] + 1e-5).all()
+            assert ((goal[:n, 2] >= REST_Z - 1e-6) & (goal[:n, 2] <= REST_Z + task.goal_region[2] + 1e-6)).all()
+            for i in range(n):
+                for j in range(i + 1, n):
+                    if t[i] == t[j]:
+                        assert not rectangles_overlap(pose[i, :2], yaw[i], pose[j, :2], yaw[j]), (w, i, j)
+                    if g[i] == g[j]:  # goal blocks (long side across the gap) could rest at both
+                        d = np.abs(goal[i, :2] - goal[j, :2])
+                        assert d[0] >= L - 1e-5 or d[1] >= W + reset.GOAL_MARGIN - 1e-5, (w, i, j, d)
+        q, qd, tq = r["joint_q"], r["joint_qd"], r["joint_target_q"]
+        arm_q = q[idx.arm_q_start.numpy()[..., None] + np.arange(9)]
+        assert np.allclose(arm_q, [*READY_Q, READY_Q[7]])
+        assert np.allclose(tq[idx.arm_q_start.numpy()[..., None] + np.arange(9)], [*READY_Q, READY_Q[7]])
+        assert (qd[idx.arm_dof_start.numpy()[..., None] + np.arange(9)] == 0).all()
+        assert (qd[idx.object_dof_start.numpy()[..., None] + np.arange(6)] == 0).all()
+
+
+def test_single_block_covers_the_region(harness):
+    """One block (and goal) is uniform over the whole region: range and standard deviation."""
+    task = TaskConfig()
+    dx, dy, gx = [], [], []
+    for _ in range(6):
+        r = harness.reset(curriculum=(0.1, 0.5, 1.0), task=task)
+        dx.append(r["pose"][:, 0, 0] - table_x(r["object_table"][:, 0], r["table_gap"]))
+        dy.append(r["pose"][:, 0, 1])
+        gx.append(r["goals"][:, 0, 0] - table_x(r["goal_table"][:, 0], r["table_gap"]))
+    for values, extent in ((dx, task.object_region[0]), (dy, task.object_region[1]), (gx, task.goal_region[0])):
+        v = np.concatenate(values)
+        assert v.min() < -0.45 * extent and v.max() > 0.45 * extent
+        assert abs(v.std() - extent / math.sqrt(12)) < 0.05 * extent
+
+
+def test_start_in_hand(harness):
+    """Object 0 sits at its arm's ready TCP (numpy DH from tests.test_panda on scenes.scene.arm_base_xform)."""
+    task = replace(TaskConfig(), start_in_hand_prob=1.0)
+    r = harness.reset(curriculum=(0.2, 0.5, 3.0), task=task)
+    starts = harness.scene.indices.arm_q_start.numpy()
+    for w in range(N):
+        arm = r["object_table"][w, 0]
+        dx, dy, dyaw = r["base_offset"][w, arm]
+        base = np.array(list(arm_base_xform(SCENE, arm, float(r["table_gap"][w]), float(dx), float(dy), float(dyaw))))
+        tcp = numpy_tcp(_pose_matrix(base), np.array(READY_Q[:7]))
+        pose = r["pose"][w, 0]
+        assert np.abs(pose[:3] - tcp[:3, 3]).max() < 1e-4
+        R = _pose_matrix(pose)[:3, :3]
+        assert abs(abs(R[0, 0]) - 1.0) < 1e-2 and R[2, 2] > 0.999  # long side across the gap, upright
+        fingers = r["joint_q"][starts[w, :, None] + np.array([7, 8])]
+        targets = r["joint_target_q"][starts[w, :, None] + np.array([7, 8])]
+        assert np.allclose(fingers[arm], 0.5 * W) and np.allclose(targets[arm], 0.0)
+        assert np.allclose(fingers[1 - arm], READY_Q[7]) and np.allclose(targets[1 - arm], READY_Q[7])
+
+
+def test_clear_solver_warmstart():
+    qacc = wp.array(np.ones((4, 66), np.float32), dtype=wp.float32, device="cpu")
+    mask = wp.array([0, 1, 0, 1], dtype=wp.int32, device="cpu")
+    reset.clear_solver_warmstart(reset_mask=mask, qacc_warmstart=qacc)
+    assert (qacc.numpy() == np.array([1, 0, 1, 0])[:, None]).all()
+
+
+# --- curriculum ------------------------------------------------------------------------
+def _advance(curriculum, stats, config=None):
+    c = wp.array(curriculum, dtype=wp.float32, device="cpu")
+    s = wp.array(stats.astype(np.float32), dtype=wp.float32, device="cpu")
+    cur.advance_curriculum(config=config or CurriculumConfig(), stats=s, curriculum=c)
+    return c.numpy(), s.numpy()
+
+
+def _stats(bins):
+    s = np.zeros((K + 1, K + 1, 2), np.float32)
+    for (n, h), (succ, eps) in bins.items():
+        s[n, h] = succ, eps
+    return s
+
+
+def test_init_curriculum():
+    assert np.allclose(cur.init_curriculum(CurriculumConfig(), device="cpu").numpy(), [0.10, 0.2, 1.0])
+
+
+@pytest.mark.parametrize("bins, expected_change", [
+    ({(1, 0): (141, 200)}, (0, 0.3, 0)),  # 0.705 > 0.7 with 200 episodes: opposite 0.2 -> 0.5
+    ({(1, 0): (139, 200)}, None),  # 0.695: below the threshold
+    ({(1, 0): (190, 199)}, None),  # one episode short of min_episodes
+    ({(2, 1): (61, 200)}, (0.05, 0, 0)),  # 0.305 > 0.3: gap 0.10 -> 0.15
+    ({(2, 1): (59, 200)}, None),
+    ({(1, 0): (199, 200), (2, 1): (199, 200)}, (0, 0.3, 0)),  # both ready: only opposite, first
+])
+def test_advance_rules(bins, expected_change):
+    stats = _stats(bins)
+    start = np.array([0.10, 0.2, 1.0], np.float32)
+    c, s = _advance(start, stats)
+    if expected_change is None:
+        assert np.array_equal(c, start) and np.array_equal(s, stats)
+    else:
+        assert np.allclose(c, start + np.array(expected_change), atol=1e-6) and (s == 0).all()
+
+
+def test_object_rule_sums_handover_counts():
+    start = np.array([0.10, 0.8, 1.5], np.float32)  # ceil(1.5) = 2 objects
+    split = {(2, 0): (72, 100), (2, 1): (30, 40), (2, 2): (40, 60)}  # 142/200 = 0.71 > 0.7
+    c, s = _advance(start, _stats(split))
+    assert np.allclose(c, [0.10, 0.8, 2.0]) and (s == 0).all()
+    short = {(2, 0): (72, 100), (2, 1): (30, 40), (2, 2): (40, 59)}  # 199 episodes
+    c, s = _advance(start, _stats(short))
+    assert np.allclose(c, start) and (s != 0).any()
+    c, _ = _advance(start, _stats({(1, 1): (200, 200), (3, 0): (200, 200)}))  # other counts never count
+    assert np.allclose(c, start)
+
+
+def test_clamping_and_final_values():
+    ready = _stats({(1, 0): (200, 200), (2, 1): (200, 200), (8, 3): (200, 200)})
+    c, s = _advance(np.array([0.28, 0.7, 7.8], np.float32), ready)
+    assert np.allclose(c, [0.28, 0.8, 7.8]) and (s == 0).all()  # opposite clamped to 0.8
+    c, s = _advance(np.array([0.28, 0.8, 7.8], np.float32), ready)
+    assert np.allclose(c, [0.30, 0.8, 7.8])  # gap clamped to 0.30
+    c, s = _advance(np.array([0.30, 0.8, 7.8], np.float32), ready)
+    assert np.allclose(c, [0.30, 0.8, 8.0])  # objects clamped to 8
+    c, s = _advance(np.array([0.30, 0.8, 8.0], np.float32), ready)
+    assert np.allclose(c, [0.30, 0.8, 8.0]) and np.array_equal(s, ready)  # all final: window kept
+
+
+def test_fixed_mode_never_changes():
+    ready = _stats({(1, 0): (200, 200), (2, 1): (200, 200), (1, 1): (200, 200)})
+    c, s = _advance(np.array([0.10, 0.2, 1.0], np.float32), ready, CurriculumConfig(mode="fixed"))
+    assert np.allclose(c, [0.10, 0.2, 1.0]) and np.array_equal(s, ready)
+
+
+@pytest.mark.parametrize("dtype", [wp.bool, wp.int32, wp.float32])
+def test_accumulate_episode_stats(dtype):
+    stats = wp.zeros((K + 1, K + 1, 2), dtype=wp.float32, device="cpu")
+    arr = lambda v, t=wp.int32: wp.array(v, dtype=t, device="cpu")  # noqa: E731
+    cur.accumulate_episode_stats(count_mask=arr([1, 1, 0, 1]), success=arr([1, 0, 1, 1], dtype),
+                                 num_objects=arr([2, 2, 2, 1]), num_handovers=arr([1, 1, 1, 0]), stats=stats)
+    s = stats.numpy()
+    assert tuple(s[2, 1]) == (1.0, 2.0) and tuple(s[1, 0]) == (1.0, 1.0) and s.sum() == 5.0
