@@ -1,0 +1,106 @@
+"""The task env: zero-copy views, masked resets, reward against numpy, IK tracking of actions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
+from bimanual_newton.spaces import ACTION_DIM
+
+LONG_EPISODES = TaskConfig(steps_per_object=1000, idle_steps=1000)
+
+
+@pytest.fixture(scope="module")
+def env():
+    """Two worlds, two blocks each, no auto-reset during the tests; the action filter off (w = 1)."""
+    cfg = EnvConfig(
+        task=LONG_EPISODES,
+        action=ActionConfig(target_filter=1.0),
+        curriculum=CurriculumConfig(mode="fixed", objects_initial=2.0, objects_final=2.0),
+        seed=3,
+    )
+    e = make_env(2, device="cpu", config=cfg)
+    e.reset()
+    return e
+
+
+def test_returned_tensors_are_views_of_warp_buffers(env):
+    obs = env.reset()
+    pairs = [(obs.policy, env.obs_buf.policy), (obs.tokens, env.obs_buf.tokens), (obs.robot, env.obs_buf.robot),
+             (obs.object_mask, env.obs_buf.mask), (obs.desired_goal, env.obs_buf.desired)]
+    obs2, reward, terminated, truncated, info = env.step(torch.zeros(2, ACTION_DIM))
+    pairs += [(reward, env.reward), (terminated, env.terminated), (truncated, env.truncated),
+              (info["success"], env.success), (info["num_objects"], env.num_objects), (obs2.policy, env.obs_buf.policy)]
+    for tensor, array in pairs:
+        assert tensor.data_ptr() == array.ptr
+    assert obs2.policy.data_ptr() == obs.policy.data_ptr()  # the same buffer, written in place
+
+
+def test_masked_reset_leaves_other_worlds_bit_identical(env):
+    for _ in range(2):
+        env.step(torch.rand(2, ACTION_DIM) * 2 - 1)
+    before = {name: arr.numpy().copy() for name, arr in _world_arrays(env).items()}
+    mask = wp.array([1, 0], dtype=wp.int32, device=env.sim.device)
+    env._reset_worlds(mask, count_finished=False)
+    after = {name: arr.numpy() for name, arr in _world_arrays(env).items()}
+    q_start = env.sim.scene.indices.arm_q_start.numpy()
+    coords_per_world = env.sim.model.joint_coord_count // env.num_envs
+    for name in before:
+        if name == "joint_q":
+            w1 = slice(coords_per_world, 2 * coords_per_world)
+            assert np.array_equal(before[name][w1], after[name][w1]), name
+            assert not np.array_equal(before[name][:coords_per_world], after[name][:coords_per_world])
+        else:
+            assert np.array_equal(before[name][1], after[name][1]), name
+    assert not np.array_equal(before["policy"][0], after["policy"][0])
+    assert q_start.shape == (2, 2)
+
+
+def _world_arrays(env) -> dict:
+    b = env.obs_buf
+    return {"policy": b.policy, "tokens": b.tokens, "goals": env.goals, "episode_step": env.episode_step,
+            "table_gap": env.sim.table_gap, "base_offset": env.sim.base_offset, "joint_q": env.sim.state_0.joint_q}
+
+
+def test_reward_and_success_match_numpy_from_body_poses(env):
+    env.reset()
+    idx = env.sim.scene.indices
+    # World 0: move its goals onto the blocks' current positions (all within d_eps -> success).
+    goals = env.goals.numpy()
+    body_q = env.sim.state_0.joint_q.numpy()
+    starts = idx.object_q_start.numpy()
+    for k in range(2):
+        goals[0, k] = body_q[starts[0, k]:starts[0, k] + 3]
+    env.goals.assign(goals)
+    for _ in range(3):
+        _, reward, _, _, info = env.step(torch.zeros(2, ACTION_DIM))
+        body = env.sim.state_0.body_q.numpy()[idx.object_body.numpy()][..., :3]  # (N, K, 3) solver output
+        active = env.sim.object_active.numpy().astype(bool)
+        far = (np.linalg.norm(body - env.goals.numpy(), axis=-1) > env.config.task.success_distance) & active
+        expected = -far.sum(axis=1) / active.sum(axis=1)
+        assert np.allclose(reward.numpy(), expected, atol=1e-6)
+        assert np.array_equal(info["success"].numpy(), far.sum(axis=1) == 0)
+    assert info["success"].numpy()[0] and reward.numpy()[0] == 0.0
+
+
+def test_ik_moves_tcp_by_the_commanded_displacement(env):
+    """Command a TCP displacement d (actions = remaining offset / 0.2 m each step): within a few
+    control steps the TCP (DH forward kinematics of the simulated joints) is at start + d within 5 mm."""
+    env.reset()
+    step = env.config.action.max_tcp_speed * env.sim.config.control_dt
+    start = env.ik.forward().numpy()[..., :3].copy()
+    d = np.array([[0.06, -0.08, 0.10], [-0.06, 0.05, -0.12]])  # per arm; arm 1 towards the gap is -x
+    target = start + d[None]
+    for _ in range(5):
+        tcp = env.ik.forward().numpy()[..., :3]
+        action = np.zeros((2, 2, 4), dtype=np.float32)
+        action[..., :3] = np.clip((target - tcp) / step, -1.0, 1.0)
+        env.step(torch.from_numpy(action.reshape(2, ACTION_DIM)))
+    # Newton's own FK of the simulated joints agrees with the kernel's TCP.
+    hands = env.sim.state_0.body_q.numpy()[env.sim.scene.indices.hand_body.numpy()]
+    tcp = env.ik.forward().numpy()[..., :3]
+    assert np.abs(tcp - target).max() < 5e-3, np.abs(tcp - target).max(axis=-1)
+    assert np.abs(hands[..., 2] - (tcp[..., 2] + 0.1034)).max() < 2e-3  # hand points down, TCP 10.34 cm below
