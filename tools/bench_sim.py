@@ -113,6 +113,8 @@ def main(argv=None):
     p.add_argument("--cone", default=SimConfig.cone)
     p.add_argument("--iterations", type=int, default=SimConfig.solver_iterations)
     p.add_argument("--ls-iterations", type=int, default=SimConfig.ls_iterations)
+    p.add_argument("--constraints-per-world", type=int, default=SimConfig.constraints_per_world)
+    p.add_argument("--contacts-per-world", type=int, default=SimConfig.contacts_per_world)
     p.add_argument("--substeps", type=int, default=SimConfig.substeps)
     p.add_argument("--dt", type=float, default=SimConfig.dt)
     p.add_argument("--link-collisions", action="store_true", help="collide arm links too (slower)")
@@ -120,7 +122,8 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args(argv)
     args.device = resolve_device(args.device)
-    sim_cfg = replace(SimConfig(), cone=args.cone, solver_iterations=args.iterations, ls_iterations=args.ls_iterations,
+    sim_cfg = replace(SimConfig(), cone=args.cone, constraints_per_world=args.constraints_per_world,
+                      contacts_per_world=args.contacts_per_world, solver_iterations=args.iterations, ls_iterations=args.ls_iterations,
                       substeps=args.substeps, dt=args.dt)
     scene_cfg = SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions))
     sizes = [int(s) for s in args.num_envs.split(",") if s]

@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Where the physics time goes at 4096 worlds (issue 2 target: 2M world-substeps/s). After `source .device/setup.sh`.
+set -u
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+run() { echo "== $*"; python -m tools.bench_sim --device cuda --num-envs 4096 --steps 10 --repeats 3 --out "$OUT/profile.jsonl" "$@" 2>&1 | grep -v "^Module" | tee -a "$OUT/profile.log" | grep -E "bench_sim|Error|error|Traceback" ; }
+run --profile
+run --objects 0
+run --objects 2
+run --cone pyramidal --iterations 10 --constraints-per-world 1400
