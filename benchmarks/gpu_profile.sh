@@ -7,3 +7,4 @@ run --profile
 run --objects 0
 run --objects 2
 run --cone pyramidal --iterations 10 --constraints-per-world 1400
+python benchmarks/env_smoke.py 4096 2>&1 | grep -v "^Module" | tee -a "$OUT/env_smoke.log"
