@@ -138,9 +138,15 @@ class BimanualEnv:
             "final_observation": self._final_obs,
             "curriculum": wp.to_torch(self.curriculum),
         }
+        # On CUDA the env works on a stream of its own: CUDA cannot capture a graph on torch's
+        # legacy default stream. Device-side waits order it with the caller's stream (no host sync).
+        self._torch_stream = None
         self._stream = None
         if wp.get_device(dev).is_cuda:
-            self._stream = wp.stream_from_torch(torch.cuda.current_stream(wp.device_to_torch(dev)))
+            self._torch_stream = torch.cuda.Stream(device=wp.device_to_torch(dev))
+            self._stream = wp.stream_from_torch(self._torch_stream)
+        self.use_graph = cfg.sim.use_cuda_graph and self._stream is not None
+        """Replay one CUDA graph per step (set False to launch kernels one by one, e.g. to profile)."""
 
     # --- public API -----------------------------------------------------------------
     @property
@@ -171,7 +177,7 @@ class BimanualEnv:
         with torch.no_grad():
             self._actions_t.copy_(actions)
         with self._scoped_stream():
-            if self._stream is None:
+            if not self.use_graph:
                 self._step_body()
             else:
                 if self._graph is None:
@@ -187,7 +193,7 @@ class BimanualEnv:
 
     # --- one control step -----------------------------------------------------------
     def _scoped_stream(self):
-        return wp.ScopedStream(self._stream) if self._stream is not None else _NullContext()
+        return _EnvStream(self._torch_stream, self._stream) if self._stream is not None else _NullContext()
 
     def _step_body(self):
         cfg, sim, idx = self.config, self.sim, self.sim.scene.indices
@@ -259,6 +265,24 @@ class BimanualEnv:
         self.ik.forward()
         self._update_tcp_motion(mask, update_unmasked=False)
         self._compute_observations(self.obs_buf)
+
+
+class _EnvStream:
+    """Run Warp work on the env's stream, ordered after and before the caller's torch stream."""
+
+    def __init__(self, torch_stream: torch.cuda.Stream, stream: wp.Stream):
+        self.torch_stream, self.scoped = torch_stream, wp.ScopedStream(stream)
+
+    def __enter__(self):
+        self.caller = torch.cuda.current_stream(self.torch_stream.device)
+        self.torch_stream.wait_stream(self.caller)
+        self.scoped.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self.scoped.__exit__(*exc)
+        self.caller.wait_stream(self.torch_stream)
+        return False
 
 
 class _NullContext:

@@ -1,0 +1,143 @@
+"""Run the scripted expert (``bimanual_newton.expert``) on a fixed task and report every episode.
+
+Proves the task is solvable in our physics: the expert picks blocks, hands them over above the
+gap and places them at their goals, in the policy's own action space. ``--task`` fixes the
+curriculum: ``local`` (every goal on the block's own table), ``handover`` (every goal on the
+other table) or ``mixed`` (opposite-goal probability ``CurriculumConfig.opposite_initial``);
+``--objects`` blocks per episode, ``--gap`` the table gap (+ up to 1 cm jitter per world).
+Runs ``--episodes`` episodes (default: one per world; each world contributes its first
+episodes) and prints one line per episode (world, success, control steps, blocks, handovers
+in the episode and handovers the expert completed), then the success rate and mean length.
+``--export-usd PATH`` records the rollout of ``--usd-worlds`` with ``tools.export_usd.UsdRecorder``
+(one frame per control step) and writes it when done.
+
+Success: every episode line says ``success 1``; a 1-block local episode takes ~25 control
+steps, a 1-block handover ~45 (the time limit is 100 per block); the last line names the USD
+file and its prim count when ``--export-usd`` is given.
+
+    python -m tools.demo --device cpu --num-envs 2 --task handover --export-usd demo.usda
+    python -m tools.demo --device cpu --num-envs 2 --task local --objects 2 --episodes 4
+    python -m tools.demo --device cuda --num-envs 256 --task mixed --objects 4 --gap 0.2
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+
+from bimanual_newton import CurriculumConfig, EnvConfig, make_env
+from bimanual_newton.expert import ExpertConfig, ScriptedExpert
+
+OPPOSITE = {"local": 0.0, "handover": 1.0, "mixed": CurriculumConfig().opposite_initial}
+"""Opposite-goal probability of each ``--task``."""
+
+
+@dataclass
+class Episode:
+    world: int
+    success: bool
+    length: int
+    objects: int
+    handovers: int
+    """Blocks whose goal is on the other table."""
+    expert_handovers: int
+    """Handovers the expert completed."""
+
+
+def task_config(task: str, objects: int, gap: float, seed: int = 0) -> EnvConfig:
+    """EnvConfig of a fixed curriculum: ``objects`` blocks, ``task``'s opposite-goal probability, ``gap``."""
+    if task not in OPPOSITE:
+        raise ValueError(f"task must be one of {sorted(OPPOSITE)}, got {task!r}")
+    p = OPPOSITE[task]
+    base = CurriculumConfig()
+    curriculum = CurriculumConfig(
+        mode="fixed", objects_initial=float(objects), objects_final=max(float(objects), base.objects_final),
+        opposite_initial=p, opposite_final=max(p, base.opposite_final),
+        gap_initial=gap, gap_final=max(gap, base.gap_final),
+    )
+    return EnvConfig(curriculum=curriculum, seed=seed)
+
+
+def run_episodes(env, expert: ScriptedExpert, episodes: int, recorder=None) -> list[Episode]:
+    """Step ``env`` with ``expert`` from a reset until each world finished ceil(episodes / N) episodes.
+
+    Returns the first ``episodes`` episodes (world-major within each round). ``recorder.record``
+    gets ``env.sim.state_0`` after every step.
+    """
+    n = env.num_envs
+    per_world = math.ceil(episodes / n)
+    obs = env.reset()
+    expert.reset()
+    if recorder is not None:
+        recorder.record(env.sim.state_0)
+    finished = torch.zeros(n, dtype=torch.long)
+    results: list[list[Episode]] = [[] for _ in range(n)]
+    while int(finished.min()) < per_world:
+        # The info views hold the new episode's counts once a world has reset: read them first.
+        objects = env.info["num_objects"].cpu().clone()
+        handovers = env.info["num_handovers"].cpu().clone()
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if recorder is not None:
+            recorder.record(env.sim.state_0)
+        done = (terminated | truncated).cpu()
+        if bool(done.any()):
+            length = info["episode_length"].cpu()
+            moved = expert.handovers_done.cpu()
+            for w in torch.nonzero(done).flatten().tolist():
+                if finished[w] < per_world:
+                    results[w].append(Episode(w, bool(terminated[w]), int(length[w]), int(objects[w]),
+                                              int(handovers[w]), int(moved[w])))
+                finished[w] += 1
+        expert.reset(terminated | truncated)
+    rounds = [results[w][r] for r in range(per_world) for w in range(n)]
+    return rounds[:episodes]
+
+
+def main(argv: list[str] | None = None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: CUDA when available)")
+    parser.add_argument("--num-envs", type=int, default=2)
+    parser.add_argument("--task", choices=sorted(OPPOSITE), default="handover")
+    parser.add_argument("--objects", type=int, default=1, help="blocks per episode")
+    parser.add_argument("--gap", type=float, default=0.10, help="table gap [m] (CurriculumConfig.gap_initial)")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes to run (default: one per world)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--handover-first", action="store_true", help="expert: handover blocks before local ones")
+    parser.add_argument("--export-usd", default=None, metavar="PATH", help="write the rollout to this USD file")
+    parser.add_argument("--usd-worlds", default="0", help="comma-separated worlds to record, or 'all'")
+    parser.add_argument("--quiet", action="store_true", help="no line per episode")
+    args = parser.parse_args(argv)
+
+    t0 = time.perf_counter()
+    env = make_env(args.num_envs, args.device, task_config(args.task, args.objects, args.gap, args.seed))
+    expert = ScriptedExpert(env, ExpertConfig(handover_first=args.handover_first))
+    recorder = None
+    if args.export_usd:
+        from tools.export_usd import UsdRecorder
+
+        worlds = None if args.usd_worlds == "all" else [int(w) for w in args.usd_worlds.split(",")]
+        recorder = UsdRecorder(env.sim.model, worlds=worlds, fps=1.0 / env.config.sim.control_dt)
+    t1 = time.perf_counter()
+    episodes = run_episodes(env, expert, args.episodes or args.num_envs, recorder)
+    t2 = time.perf_counter()
+    if not args.quiet:
+        for e in episodes:
+            print(f"world {e.world:4d}  success {int(e.success)}  steps {e.length:4d}  objects {e.objects}  "
+                  f"handovers {e.handovers}  expert handovers {e.expert_handovers}")
+    wins = [e for e in episodes if e.success]
+    mean_len = sum(e.length for e in wins) / max(len(wins), 1)
+    steps = len(recorder.frames) - 1 if recorder is not None else None
+    print(f"task {args.task}, {args.objects} objects, gap {args.gap:.2f} m: success {len(wins)}/{len(episodes)} "
+          f"= {len(wins) / len(episodes):.2f}, mean steps of successes {mean_len:.1f}; "
+          f"build {t1 - t0:.1f} s, rollout {t2 - t1:.1f} s" + (f" ({steps} control steps)" if steps else ""))
+    if recorder is not None:
+        prims = recorder.save(args.export_usd)
+        print(f"wrote {args.export_usd}: {len(recorder.frames)} frames, {prims} prims")
+
+
+if __name__ == "__main__":
+    main()
