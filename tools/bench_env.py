@@ -20,7 +20,6 @@ Success: a table row per N, no NaN, no capacity overflow, overhead under 10 % on
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import statistics
 import time
@@ -53,17 +52,6 @@ class EnvStepper:
     def step(self):
         self.env.step(self.actions[self.count % ACTION_POOL])
         self.count += 1
-
-
-def capturable_torch_stream(device: str):
-    """Run torch (and so the env, which launches on torch's current stream) on a side stream when
-    torch's current stream is the CUDA default stream, which cannot be captured (NVIDIA/warp#1266)."""
-    if not wp.get_device(device).is_cuda:
-        return contextlib.nullcontext()
-    tdev = wp.device_to_torch(device)
-    if torch.cuda.current_stream(tdev).cuda_stream != 0:
-        return contextlib.nullcontext()
-    return torch.cuda.stream(torch.cuda.Stream(tdev))
 
 
 def time_resets(env: BimanualEnv, repeats: int) -> list[float]:
@@ -135,14 +123,15 @@ def bench(num_worlds: int, args) -> dict:
         "warmup_and_timing_s": total_s,
         "nan": bool(np.isnan(q).any() or np.isnan(obs).any()),
         "overflow_worlds": len(sim.overflowed_worlds()),
-        "env_cuda_graph": env._graph is not None,
+        "env_cuda_graph": env.use_graph,
         "physics_cuda_graph": sim._graph is not None,
         "sim": asdict(sim.config),
     }
     if args.profile and wp.get_device(dev).is_cuda:
         # Plain launches of the env's step body (what its graph replays) and of the physics alone.
-        with env._scoped_stream():
-            env_rows = kernel_profile(SimpleNamespace(device=dev, simulate=env._step_body), 2, top=10**9)
+        stepper, env.use_graph = EnvStepper(env), False
+        env_rows = kernel_profile(SimpleNamespace(device=dev, simulate=stepper.step), 2, top=10**9)
+        env.use_graph = True
         physics_rows = kernel_profile(sim, 2, top=10**9)
         env_ms = print_profile("env step", env_rows)
         physics_ms = print_profile("physics", physics_rows, top=5)
@@ -177,18 +166,17 @@ def main(argv=None):
     if any(s < 1 for s in sizes):
         raise SystemExit(f"--num-envs entries must be >= 1, got {args.num_envs}")
     rows = []
-    with capturable_torch_stream(args.device):
-        for n in sizes:
-            print(f"[bench_env] {n} worlds, {args.objects} blocks ...", flush=True)
-            r = bench(n, args)
-            rows.append(r)
-            print(f"[bench_env]   env {r['env_control_steps_per_s']:,.0f} control steps/s, physics "
-                  f"{r['physics_control_steps_per_s']:,.0f}; env/physics {r['ratio']:.3f} (overhead "
-                  f"{r['overhead_pct']:.1f} %), reset {r['reset_ms']:.1f} ms (spread {r['env_spread']:.1%} / "
-                  f"{r['physics_spread']:.1%}, nan={r['nan']}, overflow worlds={r['overflow_worlds']})", flush=True)
-            if args.out:
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(r) + "\n")
+    for n in sizes:
+        print(f"[bench_env] {n} worlds, {args.objects} blocks ...", flush=True)
+        r = bench(n, args)
+        rows.append(r)
+        print(f"[bench_env]   env {r['env_control_steps_per_s']:,.0f} control steps/s, physics "
+              f"{r['physics_control_steps_per_s']:,.0f}; env/physics {r['ratio']:.3f} (overhead "
+              f"{r['overhead_pct']:.1f} %), reset {r['reset_ms']:.1f} ms (spread {r['env_spread']:.1%} / "
+              f"{r['physics_spread']:.1%}, nan={r['nan']}, overflow worlds={r['overflow_worlds']})", flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(r) + "\n")
     print("\n| device | worlds | blocks | env steps/s | physics steps/s | env/physics | overhead | reset | nan "
           "| overflow |")
     print("|---|---|---|---|---|---|---|---|---|---|")
