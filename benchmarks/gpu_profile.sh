@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
-# Where the physics time goes at 4096 worlds (issue 2 target: 2M world-substeps/s), and a full env
-# step smoke run. After `source .device/setup.sh`. Logs under $OUT.
+# Full env step vs bare physics (issue 3) and where the physics time goes at 4096 worlds (issue 2
+# target: 2M world-substeps/s). After `source .device/setup.sh`. Logs and JSON lines under $OUT.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-python benchmarks/env_smoke.py 4096 2>&1 | grep -v "^Module" | tee -a "$OUT/env_smoke.log"
-run() { echo "== $*"; python -m tools.bench_sim --device cuda --num-envs 4096 --steps 10 --repeats 3 --out "$OUT/profile.jsonl" "$@" 2>&1 | grep -v "^Module" | tee -a "$OUT/profile.log" | grep -E "bench_sim|Error|error|Traceback" ; }
-run --profile
-run --objects 0
-run --cone pyramidal --iterations 10 --constraints-per-world 1400
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+envb() { echo "== bench_env $*"; python -m tools.bench_env --device cuda --out "$OUT/bench_env.jsonl" "$@" 2>&1 | grep -v "^Module" | tee -a "$OUT/bench_env.log" | grep -E "bench_env|Error|error|Traceback|^\|" ; }
+simb() { echo "== bench_sim $*"; python -m tools.bench_sim --device cuda --num-envs 4096 --steps 10 --repeats 3 --out "$OUT/profile.jsonl" "$@" 2>&1 | grep -v "^Module" | tee -a "$OUT/profile.log" | grep -E "bench_sim|Error|error|Traceback" ; }
+envb --num-envs 4096 --profile
+simb --profile
+simb --objects 0
+envb --num-envs 1024,8192
+simb --cone pyramidal --iterations 10 --constraints-per-world 1400
