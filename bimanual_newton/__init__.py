@@ -12,6 +12,7 @@ from .arm_ik import ArmIK, IKConfig
 from .config import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig
 from .env import BimanualEnv, Observation, make_env
 from .sim import SimConfig, Simulation, resolve_device
+from .vecenv import RslRlVecEnv
 
 __all__ = [
     "ActionConfig",
@@ -21,6 +22,7 @@ __all__ = [
     "EnvConfig",
     "IKConfig",
     "Observation",
+    "RslRlVecEnv",
     "SimConfig",
     "Simulation",
     "TaskConfig",

@@ -109,12 +109,11 @@ def grasp_actions(obs: dict[str, torch.Tensor], step: int, world: int = 0) -> to
     return a
 
 
-def run_mirrored(env, first_step: int, last_step: int, gen: torch.Generator, obs=None, log=None):
+def run_mirrored(env, obs: dict[str, torch.Tensor], first_step: int, last_step: int, gen: torch.Generator):
     """Step world 0 with scripted (noisy) actions ``a`` and world 1 with ``M(a)``; check every step.
 
-    Returns the observation and the per-step deviations ``[(step, dev, reward)]``.
+    Returns the last observation and the per-step deviations ``[(step, dev, rewards)]``.
     """
-    obs = obs_dict(env._obs) if obs is None else obs
     rows = []
     for step in range(first_step, last_step):
         a = grasp_actions(obs, step) + 0.05 * torch.randn(8, generator=gen)
@@ -127,8 +126,6 @@ def run_mirrored(env, first_step: int, last_step: int, gen: torch.Generator, obs
         assert bool(info["success"][0]) == bool(info["success"][1]), f"step {step}: success differs"
         assert not terminated.any() and not truncated.any(), f"step {step}: an episode ended"
         assert_within_bounds(dev, f"step {step}")
-    if log is not None:
-        log.extend(rows)
     return obs, rows
 
 
@@ -152,9 +149,9 @@ def goals_above_blocks(env, height: float = 0.12):
 
 # ---- (a) the mirrored world -----------------------------------------------------------------
 def test_mirrored_world_observes_M_of_source(env):
-    env.reset()
+    views = env.reset()
     mirror_world(env, 0, 1)
-    obs = obs_dict(env._obs)
+    obs = obs_dict(views)
     mirrored = mirror_observation({k: v[0] for k, v in obs.items()})
     for key, value in mirrored.items():
         assert torch.allclose(obs[key][1], value, atol=1e-4, rtol=0.0), f"{key}: {(obs[key][1] - value).abs().max()}"
@@ -201,10 +198,9 @@ def test_mirror_state_is_an_involution(env):
 def test_block_velocities_follow_newton_convention(env):
     """Mid-lift (blocks moving), Newton's FK body twists (v_com, omega in world) of the mirror are
     the half-turned twists of the source."""
-    env.reset()
+    views = env.reset()
     mirror_world(env, 0, 1)
-    gen = torch.Generator().manual_seed(3)
-    run_mirrored(env, 0, 17, gen)
+    run_mirrored(env, obs_dict(views), 0, 17, torch.Generator().manual_seed(3))
     mirror_world(env, 0, 1)
     idx = env.sim.scene.indices
     active = env.sim.object_active.numpy()[0] > 0
@@ -218,17 +214,15 @@ def test_block_velocities_follow_newton_convention(env):
 
 # ---- (b), (c) equivariant dynamics -------------------------------------------------------------
 def test_dynamics_are_equivariant_through_a_grasp(env):
-    obs = env.reset()
+    views = env.reset()
     goals_above_blocks(env)
-    env._compute_observations(env.obs_buf)
-    mirror_world(env, 0, 1)
-    lifted_from = obs_dict(env._obs)["objects"][0, :, 2].clone()
-    log = []
-    obs, rows = run_mirrored(env, 0, STEPS, torch.Generator().manual_seed(1), log=log)
+    mirror_world(env, 0, 1)  # copies the goals and recomputes every world's observation
+    start = obs_dict(views)
+    obs, rows = run_mirrored(env, start, 0, STEPS, torch.Generator().manual_seed(1))
     print("\nworld 1 vs M(world 0), max deviation per step:\n" + format_rows(rows))
     assert env.episode_step.numpy().tolist() == [STEPS, STEPS], "an auto-reset happened"
     active = obs["mask"][0] > 0
-    rise = (obs["objects"][0, :, 2] - lifted_from)[active]
+    rise = (obs["objects"][0, :, 2] - start["objects"][0, :, 2])[active]
     assert rise.max() > 0.05, f"the scripted grasp lifted nothing (rise {rise.tolist()})"
     rewards = {r[0] for _, _, r in rows}
     assert len(rewards) > 1, f"reward never changed ({rewards}); (c) would be vacuous"
@@ -236,14 +230,14 @@ def test_dynamics_are_equivariant_through_a_grasp(env):
 
 def test_dynamics_are_equivariant_from_mid_episode(env):
     """Mirror while blocks are lifted (velocities and solver warm start nonzero), then go on."""
-    env.reset()
+    views = env.reset()
     gen = torch.Generator().manual_seed(2)
-    obs = obs_dict(env._obs)
+    obs = obs_dict(views)
     for step in range(16):
         a = grasp_actions(obs, step) + 0.05 * torch.randn(8, generator=gen)
         obs = obs_dict(env.step(torch.stack((a, a)))[0])
     mirror_world(env, 0, 1)
-    _, rows = run_mirrored(env, 16, STEPS, gen)
+    _, rows = run_mirrored(env, obs_dict(views), 16, STEPS, gen)
     print("\nmirrored at step 16, max deviation per step:\n" + format_rows(rows))
 
 
@@ -251,11 +245,11 @@ def test_copy_is_exact(env):
     """Control for the bounds above: an identical copy stepped with the same actions stays bit-exact
     (worlds are independent and deterministic), so the mirror's deviations are float32 rounding
     of a differently posed but equivalent world, amplified by contact events."""
-    env.reset()
+    views = env.reset()
     write_world_state(env, 1, read_world_state(env, 0))
     gen = torch.Generator().manual_seed(1)
-    obs = obs_dict(env._obs)
-    for step in range(14):
+    obs = obs_dict(views)
+    for step in range(16):
         a = grasp_actions(obs, step) + 0.05 * torch.randn(8, generator=gen)
         obs = obs_dict(env.step(torch.stack((a, a)))[0])
         for key, value in obs.items():
