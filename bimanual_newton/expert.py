@@ -15,7 +15,8 @@ centre is above the middle of the gap and its far end sticks out over the other 
 receiver, waiting above, grips that far end, the giver opens and backs off, and the receiver
 places the block. The hand cannot turn, so grip points lie on the block's long axis (from its
 quaternion) and the fingers close across it. Each arm is driven by a proportional controller,
-``action = clip(gain * (waypoint - tcp) / max_step)``; a phase ends when its waypoint is reached
+``action = clip((waypoint - tcp) / max_step)``, corrected for the env's low-pass filter on TCP
+targets so that the filtered target lands on the waypoint; a phase ends when its waypoint is reached
 within a tolerance or after a timeout, so the machine never deadlocks. Carried blocks are steered
 by their own position (waypoint = tcp + target - block), which absorbs the grasp offset. A block
 with an air goal is held there when no other unfinished block needs its arm (else it is set down
@@ -58,21 +59,19 @@ class Phase(IntEnum):
     """Receiver: down to the grip point on the far end."""
     HANDOVER_CLOSE = 7
     HANDOVER_RELEASE = 8
-    """Giver opens; the receiver holds still."""
-    HANDOVER_RETREAT = 9
-    """Giver: up and back towards its own table; then the receiver carries on."""
-    PLACE_ABOVE = 10
+    """Giver opens, the receiver holds still; then the receiver carries on (as the carrier) while
+    the giver, no longer commanded, backs off to its rest pose, its open fingers sliding off the block."""
+    PLACE_ABOVE = 9
     """Carrier: block above its goal at ``carry_height`` (or the goal's height if higher)."""
-    PLACE_DESCEND = 11
+    PLACE_DESCEND = 10
     """Carrier: block to its goal (air goal held) or onto the table below it."""
-    PLACE_RELEASE = 12
-    PLACE_RETREAT = 13
+    PLACE_RELEASE = 11
+    PLACE_RETREAT = 12
     """Carrier: open, straight up; then IDLE."""
 
 
 PICK_PHASES = (Phase.PICK_ABOVE, Phase.PICK_DESCEND, Phase.PICK_CLOSE, Phase.PICK_LIFT)
-HANDOVER_PHASES = (Phase.HANDOVER_CARRY, Phase.HANDOVER_DESCEND, Phase.HANDOVER_CLOSE,
-                   Phase.HANDOVER_RELEASE, Phase.HANDOVER_RETREAT)
+HANDOVER_PHASES = (Phase.HANDOVER_CARRY, Phase.HANDOVER_DESCEND, Phase.HANDOVER_CLOSE, Phase.HANDOVER_RELEASE)
 PLACE_PHASES = (Phase.PLACE_ABOVE, Phase.PLACE_DESCEND, Phase.PLACE_RELEASE, Phase.PLACE_RETREAT)
 
 
@@ -80,20 +79,24 @@ PLACE_PHASES = (Phase.PLACE_ABOVE, Phase.PLACE_DESCEND, Phase.PLACE_RELEASE, Pha
 class ExpertConfig:
     """Waypoint geometry (scene frame: z = 0 at the table tops), tolerances and timeouts."""
 
-    gain: float = 1.0
-    """Proportional gain on (waypoint - tcp) / max_step before clipping to [-1, 1]."""
-    approach_height: float = 0.12
+    filter_aware: bool = True
+    """Undo the env's low-pass filter on TCP targets (``ActionConfig.target_filter``, tracked here):
+    the filtered target lands on the waypoint in one step. False: plain ``(waypoint - tcp) / max_step``,
+    which only halves the distance per step (the filter's weight is 0.5)."""
+    approach_height: float = 0.06
     """TCP height above a grip point before descending (also the receiver's wait height offset)."""
-    carry_height: float = 0.12
+    carry_height: float = 0.08
     """Height of a carried block's centre on the way to its goal [m above the table top]."""
-    handover_height: float = 0.15
+    handover_height: float = 0.12
     """Height of the block's centre at the handover point (middle of the gap, y = handover_y)."""
     handover_y: float = 0.0
     handover_grip: float = 0.07
     """Distance of both hands' grip points from the block centre along its axis during a handover;
     raised automatically when the gap is too wide for the arms' reach past their table edges."""
-    handover_wait_height: float = 0.08
+    handover_wait_height: float = 0.05
     """The receiver waits this far above its grip point until the block is at the handover point."""
+    lift_clearance: float = 0.03
+    """The pick is done once the block is this far above its resting height (the carry goes on up)."""
     min_tcp_height: float = 0.022
     """Lowest TCP waypoint; the env truncates an episode when a TCP goes below ~0.017 m."""
     place_clearance: float = 0.005
@@ -102,7 +105,7 @@ class ExpertConfig:
     """How far a hand rises above the block it let go of."""
     rest_height: float = 0.22
     """Rest pose: above the own table's centre at this height."""
-    move_tolerance: float = 0.015
+    move_tolerance: float = 0.02
     """Reached a travel waypoint (approach, carry, handover point) [m]."""
     fine_tolerance: float = 0.008
     """Reached a grip or placement waypoint [m]."""
@@ -119,8 +122,10 @@ class ExpertConfig:
     move_timeout: int = 25
     """Control steps before a travel phase gives up and moves on."""
     fine_timeout: int = 12
-    grip_steps: int = 2
-    """Control steps a closing or opening hand waits (the fingers close within one step)."""
+    close_steps: int = 2
+    """Control steps a closing hand waits before the arm moves on (the fingers close within one step)."""
+    open_steps: int = 1
+    """Control steps an opening hand waits (the fingers open fully within one step)."""
 
 
 class ScriptedExpert:
@@ -139,6 +144,7 @@ class ScriptedExpert:
         self.num_envs = n = env.num_envs
         self.max_objects = k = env.max_objects
         self.max_step = cfg.action.max_tcp_speed * cfg.sim.control_dt
+        self.filter_weight = cfg.action.target_filter
         self.success_distance = cfg.task.success_distance
         self.rest_z = 0.5 * cfg.scene.object_size[1]
         """Height of a resting block's centre (its 4 cm side is vertical)."""
@@ -163,12 +169,19 @@ class ScriptedExpert:
         self.attempts = torch.zeros((n, k), dtype=torch.long, device=dev)
         self.handovers_done = torch.zeros(n, dtype=torch.long, device=dev)
         """Handovers completed this episode (for reports)."""
+        self.target = torch.zeros((n, 2, 3), device=dev)
+        """(N, 2, 3) estimate of the env's filtered TCP target (its filter state), scene frame."""
+        self._fresh = torch.ones(n, dtype=torch.bool, device=dev)
+        """Worlds just reset: the env's filter restarts at the TCP."""
         self._timeout = torch.zeros(len(Phase), dtype=torch.long, device=dev)
         c = self.config
         for p in Phase:
             fine = p in (Phase.PICK_DESCEND, Phase.HANDOVER_DESCEND, Phase.PLACE_DESCEND)
-            grip = p in (Phase.PICK_CLOSE, Phase.HANDOVER_CLOSE, Phase.HANDOVER_RELEASE, Phase.PLACE_RELEASE)
-            self._timeout[p] = c.grip_steps if grip else (c.fine_timeout if fine else c.move_timeout)
+            self._timeout[p] = c.fine_timeout if fine else c.move_timeout
+        for p in (Phase.PICK_CLOSE, Phase.HANDOVER_CLOSE):
+            self._timeout[p] = c.close_steps
+        for p in (Phase.HANDOVER_RELEASE, Phase.PLACE_RELEASE):
+            self._timeout[p] = c.open_steps
         self._timeout[Phase.IDLE] = 1 << 30
 
     # --- public API -----------------------------------------------------------------
@@ -182,6 +195,7 @@ class ScriptedExpert:
         self.held = torch.where(m[:, None], NO_OBJECT, self.held)
         self.attempts = torch.where(m[:, None], 0, self.attempts)
         self.handovers_done = torch.where(m, 0, self.handovers_done)
+        self._fresh = self._fresh | m
 
     @torch.no_grad()
     def act(self, obs) -> torch.Tensor:
@@ -199,9 +213,26 @@ class ScriptedExpert:
         self._advance(v, done, fail)
         wp = wp.clone()
         wp[..., 2] = wp[..., 2].clamp(min=self.config.min_tcp_height)
-        delta = (self.config.gain * (wp - v.tcp) / self.max_step).clamp(-1.0, 1.0)
+        delta = self._delta(v.tcp, wp)
         actions = torch.cat([delta, finger[..., None]], dim=-1)  # (N, 2, 4)
         return actions.reshape(self.num_envs, spaces.ACTION_DIM)
+
+    def _delta(self, tcp: torch.Tensor, wp: torch.Tensor) -> torch.Tensor:
+        """(N, 2, 3) TCP actions in [-1, 1] towards the waypoints ``wp``.
+
+        The env sets target = w * (tcp + a * max_step) + (1 - w) * previous target, so
+        a = ((wp - (1 - w) * previous) / w - tcp) / max_step puts the target on the waypoint.
+        """
+        w = self.filter_weight
+        prev = torch.where(self._fresh[:, None, None], tcp, self.target)
+        if self.config.filter_aware:
+            delta = ((wp - (1.0 - w) * prev) / w - tcp) / self.max_step
+        else:
+            delta = (wp - tcp) / self.max_step
+        delta = delta.clamp(-1.0, 1.0)
+        self.target = w * (tcp + delta * self.max_step) + (1.0 - w) * prev
+        self._fresh = torch.zeros_like(self._fresh)
+        return delta
 
     # --- observation ----------------------------------------------------------------
     def _view(self, obs) -> _View:
@@ -309,8 +340,8 @@ class ScriptedExpert:
         steps = (
             (Phase.PICK_ABOVE, above, 1.0, (tcp - above).norm(dim=-1) < c.move_tolerance),
             (Phase.PICK_DESCEND, at_grip, 1.0, (tcp - at_grip).norm(dim=-1) < c.fine_tolerance),
-            (Phase.PICK_CLOSE, at_grip, -1.0, self.timer + 1 >= c.grip_steps),
-            (Phase.PICK_LIFT, lift, -1.0, tcp[:, 2] > c.carry_height - c.move_tolerance),
+            (Phase.PICK_CLOSE, at_grip, -1.0, self.timer + 1 >= c.close_steps),
+            (Phase.PICK_LIFT, lift, -1.0, v.obj_pos[:, 2] > self.rest_z + c.lift_clearance),
         )
         for phase, target, fing, reached in steps:
             m = self.phase == phase
@@ -318,7 +349,7 @@ class ScriptedExpert:
             done = done | (m & reached)
         # A block that stayed behind failed the pick; a handover's receiver waits open above the gap.
         lifting = self.phase == Phase.PICK_LIFT
-        came_along = ((v.obj_pos - tcp).norm(dim=-1) < c.lost_distance) & (v.obj_pos[:, 2] > self.rest_z + 0.03)
+        came_along = ((v.obj_pos - tcp).norm(dim=-1) < c.lost_distance) & (v.obj_pos[:, 2] > self.rest_z + c.lift_clearance)
         fail = fail | (lifting & (done | (self.timer + 1 >= self._timeout[Phase.PICK_LIFT])) & ~came_along)
         in_pick = _any_phase(self.phase, PICK_PHASES) & self.handover
         wp, finger = _command(wp, finger, in_pick, 1 - arm, self._receiver_wait(v, 1 - arm), 1.0)
@@ -335,8 +366,6 @@ class ScriptedExpert:
         hold_g = tcp_g + point - v.obj_pos  # steer the block's centre to the handover point
         wait = self._receiver_wait(v, receiver)
         grip_r = v.obj_pos + (self._sign[receiver] * v.handover_grip)[:, None] * v.obj_axis
-        back = torch.stack([self._sign[giver] * (v.handover_grip + 0.10), torch.full_like(point[:, 0], c.handover_y),
-                            torch.full_like(point[:, 0], c.handover_height + c.retreat_height)], -1)
         m = self.phase == Phase.HANDOVER_CARRY
         wp, finger = _command(wp, finger, m, giver, hold_g, -1.0)
         wp, finger = _command(wp, finger, m, receiver, wait, 1.0)
@@ -349,19 +378,13 @@ class ScriptedExpert:
         m = self.phase == Phase.HANDOVER_CLOSE
         wp, finger = _command(wp, finger, m, giver, hold_g, -1.0)
         wp, finger = _command(wp, finger, m, receiver, grip_r, -1.0)
-        done = done | (m & (self.timer + 1 >= c.grip_steps))
+        done = done | (m & (self.timer + 1 >= c.close_steps))
         m = self.phase == Phase.HANDOVER_RELEASE
         wp, finger = _command(wp, finger, m, giver, tcp_g, 1.0)
         wp, finger = _command(wp, finger, m, receiver, tcp_r, -1.0)
-        done = done | (m & (self.timer + 1 >= c.grip_steps))
-        m = self.phase == Phase.HANDOVER_RETREAT
-        wp, finger = _command(wp, finger, m, giver, back, 1.0)
-        wp, finger = _command(wp, finger, m, receiver, tcp_r, -1.0)
-        done = done | (m & (tcp_g[:, 2] > v.obj_pos[:, 2] + 0.5 * c.retreat_height))
-        carrying = _any_phase(self.phase, (Phase.HANDOVER_CARRY, Phase.HANDOVER_DESCEND, Phase.HANDOVER_CLOSE))
-        lost_g = (v.obj_pos - tcp_g).norm(dim=-1) > c.lost_distance
-        lost_r = (v.obj_pos - tcp_r).norm(dim=-1) > c.lost_distance
-        fail = fail | (carrying & lost_g) | (m & lost_r)
+        done = done | (m & (self.timer + 1 >= c.open_steps))
+        carrying = _any_phase(self.phase, HANDOVER_PHASES)
+        fail = fail | (carrying & ((v.obj_pos - tcp_g).norm(dim=-1) > c.lost_distance))
         return wp, finger, done, fail
 
     def _place(self, v: _View, wp, finger, done, fail):
@@ -392,7 +415,7 @@ class ScriptedExpert:
         fail = fail | (carrying & ((v.obj_pos - tcp).norm(dim=-1) > c.lost_distance))
         m = self.phase == Phase.PLACE_RELEASE
         wp, finger = _command(wp, finger, m, arm, tcp, 1.0)
-        done = done | (m & (self.timer + 1 >= c.grip_steps))
+        done = done | (m & (self.timer + 1 >= c.open_steps))
         m = self.phase == Phase.PLACE_RETREAT
         wp, finger = _command(wp, finger, m, arm, up, 1.0)
         done = done | (m & (tcp[:, 2] > v.obj_pos[:, 2] + 0.6 * c.retreat_height))
@@ -413,8 +436,7 @@ class ScriptedExpert:
         nxt = p + 1
         nxt = torch.where(p == Phase.PICK_LIFT, torch.where(self.handover, int(Phase.HANDOVER_CARRY),
                                                             int(Phase.PLACE_ABOVE)), nxt)
-        handed = step & (p == Phase.HANDOVER_RETREAT)
-        nxt = torch.where(p == Phase.HANDOVER_RETREAT, int(Phase.PLACE_ABOVE), nxt)
+        handed = step & (p == Phase.HANDOVER_RELEASE)
         held = step & (p == Phase.PLACE_DESCEND) & self.hold_plan
         nxt = torch.where(held | (p == Phase.PLACE_RETREAT), int(Phase.IDLE), nxt)
         self.held[self._ar, self.arm] = torch.where(held, self.obj, self.held[self._ar, self.arm])

@@ -57,9 +57,14 @@ def obs_dict(obs) -> dict[str, torch.Tensor]:
 
 
 def quat_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Rotation angle between unit quaternions (..., 4), sign-blind [rad]."""
-    dot = (a * b).sum(-1).abs().clamp(max=1.0)
-    return 2.0 * torch.acos(dot)
+    """Rotation angle between unit quaternions (..., 4), sign-blind [rad].
+
+    ``4 asin(|a - b| / 2)`` (|a - b| = 2 sin(angle / 4)), not ``2 acos(a . b)``, which cannot
+    resolve angles below ~7e-4 rad in float32.
+    """
+    a, b = a.double(), b.double()
+    chord = torch.minimum((a - b).norm(dim=-1), (a + b).norm(dim=-1))
+    return 4.0 * torch.asin((0.5 * chord).clamp(max=1.0))
 
 
 def mirror_deviation(obs: dict[str, torch.Tensor], src: int = 0, dst: int = 1) -> dict[str, float]:
@@ -195,21 +200,30 @@ def test_mirror_state_is_an_involution(env):
     assert max(diff.values()) == 0.0, diff
 
 
-def test_block_velocities_follow_newton_convention(env):
-    """Mid-lift (blocks moving), Newton's FK body twists (v_com, omega in world) of the mirror are
-    the half-turned twists of the source."""
+def throw_block(env, world: int = 0) -> int:
+    """Lift world ``world``'s first block 15 cm and give it a linear and angular velocity; returns its slot."""
+    s = read_world_state(env, world)
+    k = int(np.flatnonzero(s.object_active)[0])
+    s.object_q[k, 2] += 0.15
+    s.object_qd[k] = (0.4, -0.3, 0.8, 3.0, -2.0, 6.0)  # v_com [m/s], omega [rad/s], world frame
+    write_world_state(env, world, s)
+    return k
+
+
+def test_thrown_block_is_mirrored_with_newton_velocity_convention(env):
+    """A block flying and spinning: Newton's FK body twists (v_com, omega, world) of the mirror are
+    the half-turned twists of the source, and the flight stays mirrored (a wrong velocity rule
+    shows up here at once: the block spins about a tilted axis and drifts off)."""
     views = env.reset()
+    k = throw_block(env)
     mirror_world(env, 0, 1)
-    run_mirrored(env, obs_dict(views), 0, 17, torch.Generator().manual_seed(3))
-    mirror_world(env, 0, 1)
-    idx = env.sim.scene.indices
-    active = env.sim.object_active.numpy()[0] > 0
-    bodies = idx.object_body.numpy()
-    qd = env.sim.state_0.body_qd.numpy()
-    src, dst = qd[bodies[0, active]], qd[bodies[1, active]]
-    assert np.abs(src[:, :3]).max() > 0.05, "blocks should be moving mid-lift"
-    np.testing.assert_allclose(dst[:, :3], half_turn(src[:, :3]), atol=1e-5)
-    np.testing.assert_allclose(dst[:, 3:], half_turn(src[:, 3:]), atol=1e-5)
+    bodies = env.sim.scene.indices.object_body.numpy()[:, k]
+    qd = env.sim.state_0.body_qd.numpy()[bodies]
+    np.testing.assert_allclose(qd[1, :3], half_turn(qd[0, :3]), atol=1e-6)
+    np.testing.assert_allclose(qd[1, 3:], half_turn(qd[0, 3:]), atol=1e-6)
+    gen = torch.Generator().manual_seed(3)
+    _, rows = run_mirrored(env, obs_dict(views), 0, 4, gen)
+    print("\nthrown block, max deviation per step:\n" + format_rows(rows))
 
 
 # ---- (b), (c) equivariant dynamics -------------------------------------------------------------

@@ -1,0 +1,66 @@
+"""The scripted expert solves 1-block tasks in our physics (CPU, 2 worlds, fixed seed).
+
+End-to-end: the real env (IK, SolverMuJoCo, task kernels) driven by ``ScriptedExpert`` through
+``tools.demo.run_episodes``. A 1-block local episode takes ~25-30 control steps, a 1-block
+handover at gap 0.10 m ~45 (limit 100 per block); we require success within 60.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from bimanual_newton import make_env
+from bimanual_newton.expert import ScriptedExpert, _long_axis
+from tools.demo import run_episodes, task_config
+
+NUM_WORLDS = 2
+SEED = 3
+MAX_STEPS = 60
+
+
+def _env(task: str):
+    return make_env(NUM_WORLDS, "cpu", task_config(task, objects=1, gap=0.10, seed=SEED))
+
+
+@pytest.fixture(scope="module")
+def local_env():
+    return _env("local")
+
+
+@pytest.fixture(scope="module")
+def handover_env():
+    return _env("handover")
+
+
+def test_long_axis_points_along_block_towards_plus_x():
+    # Yaw 0.3 about z: quat (0, 0, sin 0.15, cos 0.15) -> axis (cos 0.3, sin 0.3, 0).
+    # Yaw pi + 0.3 is the same block turned end for end: the axis is flipped back to +x.
+    def yaw_quat(a):
+        return torch.tensor([0.0, 0.0, math.sin(a / 2), math.cos(a / 2)])
+
+    axis = _long_axis(torch.stack([yaw_quat(0.3), yaw_quat(math.pi + 0.3), yaw_quat(-0.3)]))
+    expected = torch.tensor([[math.cos(0.3), math.sin(0.3), 0.0], [math.cos(0.3), math.sin(0.3), 0.0],
+                             [math.cos(0.3), -math.sin(0.3), 0.0]])
+    torch.testing.assert_close(axis, expected, atol=1e-6, rtol=0)
+
+
+def _check_solved(env, handovers: int):
+    expert = ScriptedExpert(env)
+    episodes = run_episodes(env, expert, NUM_WORLDS)
+    assert [e.objects for e in episodes] == [1] * NUM_WORLDS
+    assert [e.handovers for e in episodes] == [handovers] * NUM_WORLDS
+    summary = [(e.world, e.success, e.length) for e in episodes]
+    assert all(e.success for e in episodes), f"(world, success, steps): {summary}"
+    assert all(e.length <= MAX_STEPS for e in episodes), f"(world, success, steps): {summary}"
+    assert [e.expert_handovers for e in episodes] == [handovers] * NUM_WORLDS
+
+
+def test_expert_solves_one_block_local(local_env):
+    _check_solved(local_env, handovers=0)
+
+
+def test_expert_solves_one_block_handover(handover_env):
+    _check_solved(handover_env, handovers=1)
