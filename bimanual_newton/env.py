@@ -188,6 +188,13 @@ class BimanualEnv:
         t = wp.to_torch
         return self._obs, t(self.reward), t(self.terminated), t(self.truncated), self.info
 
+    def refresh_observations(self) -> Observation:
+        """Recompute TCP poses and observations from the current state (after editing it by hand)."""
+        with self._scoped_stream():
+            self.ik.forward()
+            self._compute_observations(self.obs_buf)
+        return self._obs
+
     def clear_episode_stats(self):
         self.episode_stats.zero_()
 

@@ -50,7 +50,7 @@ from .spaces import (
 
 assert NUM_ARMS == 2, "M swaps exactly two arms"
 
-POSITION_KEYS = ("goals", "achieved")
+POSITION_KEYS = ("desired_goal", "achieved_goal")
 """Observation keys holding (..., K, 3) positions."""
 
 
@@ -174,9 +174,9 @@ def num_objects_of_policy(dim: int) -> int:
 
 
 def mirror_observation(obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """M on an observation dict with any of robot / objects / goals / achieved / mask / tokens / policy.
+    """M on an observation dict with any of the env's keys (robot, objects, desired_goal, achieved_goal, object_mask, tokens, policy).
 
-    Returns a new dict with the same keys; ``mask`` is passed through unchanged (same tensor).
+    Returns a new dict with the same keys; ``object_mask`` is passed through unchanged (same tensor).
     Unknown keys raise, so nothing reaches a network unmirrored by accident.
     """
     out = {}
@@ -187,7 +187,7 @@ def mirror_observation(obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tenso
             out[key] = mirror_objects(value)
         elif key in POSITION_KEYS:
             out[key] = mirror_positions(value)
-        elif key == "mask":
+        elif key == "object_mask":
             out[key] = value
         elif key == "tokens":
             out[key] = mirror_tokens(value)

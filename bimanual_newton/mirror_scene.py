@@ -30,7 +30,7 @@ with the arms swapped:
   way: arm rows swapped, block linear parts half-turned, angular parts unchanged.
 
 Host-side NumPy (a test and analysis tool, not a per-step path). This module reaches into
-the env's private helpers ``BimanualEnv._compute_observations`` and the buffers behind it
+the env's buffers (and ``BimanualEnv.refresh_observations``)
 on purpose: mirroring a world is a privileged operation on the env's state. The mirrored
 observation equals ``M(obs)`` only with ``TaskConfig.hide_partner_arm`` off (that mode hides
 arm 1 only, which M does not commute with).
@@ -192,6 +192,12 @@ def _assign_rows(array: wp.array, w: int, rows: np.ndarray):
     array.assign(full)
 
 
+def _merge(row: np.ndarray, cols: np.ndarray, values: np.ndarray) -> np.ndarray:
+    row = row.copy()
+    row[cols] = values
+    return row
+
+
 def write_world_state(env, w: int, s: WorldState):
     """Write ``s`` into world ``w``, pose its tables and bases, and recompute kinematics and observations."""
     sim, idx = env.sim, env.sim.scene.indices
@@ -223,14 +229,7 @@ def write_world_state(env, w: int, s: WorldState):
     mask[w] = 1
     sim.apply_layout(wp.array(mask, dtype=wp.int32, device=sim.device))
     sim.forward_kinematics()
-    env.ik.forward()
-    env._compute_observations(env.obs_buf)  # private on purpose (module docstring)
-
-
-def _merge(row: np.ndarray, cols: np.ndarray, values: np.ndarray) -> np.ndarray:
-    row = row.copy()
-    row[cols] = values
-    return row
+    env.refresh_observations()
 
 
 def local_dof_starts(env, w: int) -> tuple[np.ndarray, np.ndarray]:

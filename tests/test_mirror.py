@@ -59,7 +59,7 @@ def random_obs(gen: torch.Generator, n: int = 8, dtype=torch.float32) -> dict[st
     objects, goals = objects * mask[..., None], goals * mask[..., None]
     robot_rep = robot.flatten(-2)[:, None, :].expand(n, K, ROBOT_DIM)
     return {
-        "robot": robot, "objects": objects, "goals": goals, "achieved": objects[..., OBJ_POS], "mask": mask,
+        "robot": robot, "objects": objects, "desired_goal": goals, "achieved_goal": objects[..., OBJ_POS], "object_mask": mask,
         "tokens": torch.cat((robot_rep, objects, goals), dim=-1),
         "policy": torch.cat((robot.flatten(-2), objects.flatten(-2), goals.flatten(-2)), dim=-1),
     }
@@ -108,17 +108,17 @@ def test_mirror_observation_consistent(gen):
     saved = {k: v.clone() for k, v in obs.items()}
     m = M.mirror_observation(obs)
     n = m["robot"].shape[0]
-    assert m["mask"] is obs["mask"]
-    assert torch.equal(m["achieved"], m["objects"][..., OBJ_POS])
+    assert m["object_mask"] is obs["object_mask"]
+    assert torch.equal(m["achieved_goal"], m["objects"][..., OBJ_POS])
     rep = m["robot"].flatten(-2)[:, None, :].expand(n, K, ROBOT_DIM)
-    assert torch.equal(m["tokens"], torch.cat((rep, m["objects"], m["goals"]), dim=-1))
-    flat = torch.cat((m["robot"].flatten(-2), m["objects"].flatten(-2), m["goals"].flatten(-2)), dim=-1)
+    assert torch.equal(m["tokens"], torch.cat((rep, m["objects"], m["desired_goal"]), dim=-1))
+    flat = torch.cat((m["robot"].flatten(-2), m["objects"].flatten(-2), m["desired_goal"].flatten(-2)), dim=-1)
     assert torch.equal(m["policy"], flat)
     assert torch.equal(M.mirror_policy_obs(obs["policy"], K), flat)
     for k, v in saved.items():
         assert torch.equal(obs[k], v), f"{k} modified in place"
     with pytest.raises(KeyError):
-        M.mirror_observation({"bogus": obs["mask"]})
+        M.mirror_observation({"bogus": obs["object_mask"]})
     with pytest.raises(ValueError):
         M.mirror_policy_obs(obs["policy"], K + 1)
 
@@ -132,8 +132,8 @@ def test_kernels_match_torch(gen):
         return wp.array(t.reshape(t.shape[0], -1).numpy(), dtype=wp.float32, device="cpu")
 
     m = M.mirror_observation(obs)
-    outs = km.mirror_observation_arrays(arr(obs["robot"]), arr(obs["objects"]), arr(obs["goals"]), arr(obs["achieved"]))
-    for key, out in zip(("robot", "objects", "goals", "achieved"), outs):
+    outs = km.mirror_observation_arrays(arr(obs["robot"]), arr(obs["objects"]), arr(obs["desired_goal"]), arr(obs["achieved_goal"]))
+    for key, out in zip(("robot", "objects", "desired_goal", "achieved_goal"), outs):
         np.testing.assert_array_equal(out.numpy(), m[key].reshape(n, -1).numpy(), err_msg=key)
     np.testing.assert_array_equal(km.mirror_policy_array(arr(obs["policy"])).numpy(), m["policy"].numpy())
     tokens = wp.array(obs["tokens"].contiguous().numpy(), dtype=wp.float32, device="cpu")

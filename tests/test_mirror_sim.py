@@ -7,10 +7,14 @@
 (c) rewards, success and episode ends of the two worlds are equal at every step.
 
 The two worlds are not bit-identical after contact events: the mirrored world rounds
-differently (float32) and grasps and lift-offs amplify that, exactly as a 1e-7 rad
-perturbation of an identical copy does (see ``test_copy_is_exact``). Bounds: 2 mm, 0.02 rad,
-0.02 m/s; measured on seeds 0-7 (CPU): about 0.4 mm, 0.003 rad, 0.007 m/s at most.
-One 2-world env, ~60 control steps: ~25 s on a CPU after the first Warp compile.
+differently (float32: bases posed at yaw -pi/2 vs +pi/2, contacts listed in another order),
+and closing a grasp or lifting a block off the table (a near-degenerate box-box contact)
+amplifies that, exactly as a 1e-7 rad perturbation of an identical copy does (an unperturbed
+copy stays bit-exact: ``test_copy_is_exact``). Bounds: 2 mm, 0.02 rad, 0.02 m/s. Measured on
+the CPU over 32 episodes of this script: at most 0.94 mm, 8.8e-3 rad, 1.8e-3 m/s; copies
+perturbed by 1e-7 rad reached 2.1 mm and 0.054 rad in 1 of 24 episodes, so the bounds hold for
+the (deterministic) episodes here, not for every episode of every length.
+One 2-world env, ~60 control steps: ~15 s on a CPU after the first Warp compile.
 """
 
 from __future__ import annotations
@@ -30,8 +34,6 @@ from bimanual_newton.mirror_scene import (
 
 from .helpers import down_targets
 
-OBS_KEYS = {"desired_goal": "goals", "achieved_goal": "achieved", "object_mask": "mask"}
-"""env Observation field -> bimanual_newton.mirror key (the two name the goal fields differently)."""
 POS_TOL, QUAT_TOL, VEL_TOL = 2e-3, 0.02, 0.02  # m, rad, m/s
 STEPS = 20
 TIMELINE = ((8, "above"), (12, "descend"), (15, "close"), (STEPS, "lift"))
@@ -53,7 +55,7 @@ def env():
 
 
 def obs_dict(obs) -> dict[str, torch.Tensor]:
-    return {OBS_KEYS.get(k, k): v.clone() for k, v in obs.as_dict().items()}
+    return {k: v.clone() for k, v in obs.as_dict().items()}
 
 
 def quat_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -71,7 +73,7 @@ def mirror_deviation(obs: dict[str, torch.Tensor], src: int = 0, dst: int = 1) -
     """Largest deviation of world ``dst``'s observation from M(world ``src``'s), by quantity."""
     mirrored = mirror_observation({k: v[src] for k, v in obs.items()})
     got = {k: v[dst] for k, v in obs.items()}
-    active = got["mask"] > 0
+    active = got["object_mask"] > 0
     robot, want = got["robot"], mirrored["robot"]
     return {
         "tcp_pos": float((robot[:, :3] - want[:, :3]).abs().max()),
@@ -79,7 +81,7 @@ def mirror_deviation(obs: dict[str, torch.Tensor], src: int = 0, dst: int = 1) -
         "finger": float((robot[:, 6] - want[:, 6]).abs().max()),
         "obj_pos": float((got["objects"][active, :3] - mirrored["objects"][active, :3]).abs().max()),
         "obj_rot": float(quat_angle(got["objects"][active, 3:], mirrored["objects"][active, 3:]).max()),
-        "goal": float((got["goals"] - mirrored["goals"]).abs().max()),
+        "goal": float((got["desired_goal"] - mirrored["desired_goal"]).abs().max()),
         "all_keys": max(float((got[k] - mirrored[k]).abs().max()) for k in got),
     }
 
@@ -96,7 +98,7 @@ def grasp_actions(obs: dict[str, torch.Tensor], step: int, world: int = 0) -> to
     A proportional TCP controller (full action = 0.2 m); arms without a block sway.
     """
     phase = next(name for end, name in TIMELINE if step < end)
-    robot, objects, mask = obs["robot"][world], obs["objects"][world], obs["mask"][world]
+    robot, objects, mask = obs["robot"][world], obs["objects"][world], obs["object_mask"][world]
     a = torch.zeros(8)
     for arm in range(2):
         side = -1.0 if arm == 0 else 1.0  # arm 0's table is at -x
@@ -160,7 +162,7 @@ def test_mirrored_world_observes_M_of_source(env):
     mirrored = mirror_observation({k: v[0] for k, v in obs.items()})
     for key, value in mirrored.items():
         assert torch.allclose(obs[key][1], value, atol=1e-4, rtol=0.0), f"{key}: {(obs[key][1] - value).abs().max()}"
-    assert obs["mask"][1].sum() >= 1
+    assert obs["object_mask"][1].sum() >= 1
 
 
 def test_same_joint_angles_give_half_turned_arms(env):
@@ -235,7 +237,7 @@ def test_dynamics_are_equivariant_through_a_grasp(env):
     obs, rows = run_mirrored(env, start, 0, STEPS, torch.Generator().manual_seed(1))
     print("\nworld 1 vs M(world 0), max deviation per step:\n" + format_rows(rows))
     assert env.episode_step.numpy().tolist() == [STEPS, STEPS], "an auto-reset happened"
-    active = obs["mask"][0] > 0
+    active = obs["object_mask"][0] > 0
     rise = (obs["objects"][0, :, 2] - start["objects"][0, :, 2])[active]
     assert rise.max() > 0.05, f"the scripted grasp lifted nothing (rise {rise.tolist()})"
     rewards = {r[0] for _, _, r in rows}
