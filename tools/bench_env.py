@@ -32,7 +32,7 @@ import warp as wp
 
 from bimanual_newton import BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
 from scenes.scene import SceneConfig
-from tools.bench_sim import kernel_profile, time_steps
+from tools.bench_sim import add_timing_args, kernel_profile, time_steps
 
 ACTION_POOL = 16
 """Distinct random action batches cycled through while timing."""
@@ -146,12 +146,7 @@ def bench(num_worlds: int, args) -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda if available)")
-    p.add_argument("--num-envs", default="1024,4096,8192", help="comma-separated world counts")
-    p.add_argument("--objects", type=int, default=8, help="active blocks per world (curriculum fixed there)")
-    p.add_argument("--steps", type=int, default=20, help="control steps per timed run")
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--warmup", type=int, default=3)
+    add_timing_args(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--profile", action="store_true", help="also print per-kernel GPU time (CUDA only)")
     p.add_argument("--out", default=None, help="append JSON lines here")

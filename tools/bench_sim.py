@@ -102,14 +102,19 @@ def bench(num_worlds: int, args, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> 
     return result
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_timing_args(p: argparse.ArgumentParser):
+    """The options every benchmark shares: device, sizes, blocks, timing."""
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda if available)")
     p.add_argument("--num-envs", default="1024,4096,8192", help="comma-separated world counts")
     p.add_argument("--objects", type=int, default=8, help="active blocks per world")
     p.add_argument("--steps", type=int, default=20, help="control steps per timed run")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--warmup", type=int, default=3)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_timing_args(p)
     p.add_argument("--cone", default=SimConfig.cone)
     p.add_argument("--iterations", type=int, default=SimConfig.solver_iterations)
     p.add_argument("--ls-iterations", type=int, default=SimConfig.ls_iterations)
