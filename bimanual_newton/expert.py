@@ -105,6 +105,14 @@ class ExpertConfig:
     """How far a hand rises above the block it let go of."""
     rest_height: float = 0.22
     """Rest pose: above the own table's centre at this height."""
+    outward_step: float = 0.03
+    """Most a waypoint may move away from its arm's base (horizontally) per control step [m]. The IK
+    clamps each joint's step at its velocity limit, so fast outward moves sag the TCP by up to ~10 cm."""
+    travel_step: float = 0.08
+    """Most a waypoint may move horizontally per control step [m] (fast diagonal moves sag too)."""
+    travel_clearance: float = 0.06
+    """Extra height of approach and carry waypoints while still far away (up to this much, 1:1 with the
+    remaining horizontal distance), so that travel sags clear the other blocks."""
     move_tolerance: float = 0.02
     """Reached a travel waypoint (approach, carry, handover point) [m]."""
     fine_tolerance: float = 0.008
@@ -149,6 +157,7 @@ class ScriptedExpert:
         self.rest_z = 0.5 * cfg.scene.object_size[1]
         """Height of a resting block's centre (its 4 cm side is vertical)."""
         self.table_width = cfg.scene.table_size[0]
+        self.arm_mount = cfg.scene.arm_mount
         self.overreach = cfg.action.workspace_x[1] - 0.5 * self.table_width
         """How far past its table's inner edge a TCP may go [m]."""
         dev = self.device
@@ -213,18 +222,28 @@ class ScriptedExpert:
         self._advance(v, done, fail)
         wp = wp.clone()
         wp[..., 2] = wp[..., 2].clamp(min=self.config.min_tcp_height)
-        delta = self._delta(v.tcp, wp)
+        delta = self._delta(v.tcp, wp, v.base)
         actions = torch.cat([delta, finger[..., None]], dim=-1)  # (N, 2, 4)
         return actions.reshape(self.num_envs, spaces.ACTION_DIM)
 
-    def _delta(self, tcp: torch.Tensor, wp: torch.Tensor) -> torch.Tensor:
-        """(N, 2, 3) TCP actions in [-1, 1] towards the waypoints ``wp``.
+    def _delta(self, tcp: torch.Tensor, wp: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+        """(N, 2, 3) TCP actions in [-1, 1] towards the waypoints ``wp``; ``base`` (2, 2) arm base xy.
 
-        The env sets target = w * (tcp + a * max_step) + (1 - w) * previous target, so
+        The target's horizontal step is capped at ``travel_step``, its step away from the base at
+        ``outward_step`` (the env's IK sags on fast or outward moves). The env sets
+        target = w * (tcp + a * max_step) + (1 - w) * previous target, so
         a = ((wp - (1 - w) * previous) / w - tcp) / max_step puts the target on the waypoint.
         """
         w = self.filter_weight
         prev = torch.where(self._fresh[:, None, None], tcp, self.target)
+        radial = prev[..., :2] - base
+        radial = radial / radial.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+        step = wp - prev
+        outward = (step[..., :2] * radial).sum(-1, keepdim=True)
+        excess = (outward - self.config.outward_step).clamp(min=0.0)
+        flat = step[..., :2] - excess * radial
+        flat = flat * (self.config.travel_step / flat.norm(dim=-1, keepdim=True).clamp(min=1e-9)).clamp(max=1.0)
+        wp = torch.cat([prev[..., :2] + flat, wp[..., 2:]], dim=-1)
         if self.config.filter_aware:
             delta = ((wp - (1.0 - w) * prev) / w - tcp) / self.max_step
         else:
@@ -255,6 +274,8 @@ class ScriptedExpert:
         centre = self._sign * (0.5 * gap + 0.5 * self.table_width)  # (2,) own table centre x
         v.rest = torch.stack([centre, torch.zeros_like(centre), torch.full_like(centre, c.rest_height)], dim=-1)
         v.rest = v.rest.expand(self.num_envs, 2, 3)
+        mx, my = self.arm_mount  # arm 0's base on its table; arm 1's is the mirror image
+        v.base = torch.stack([centre - self._sign * mx, -self._sign * my], dim=-1)  # (2, 2) nominal base xy
         v.handover_grip = torch.clamp(0.5 * gap - self.overreach + 0.01, min=c.handover_grip)
         # Current block of each world.
         o = self.obj
@@ -334,7 +355,8 @@ class ScriptedExpert:
         offset = torch.where(self.handover, self._sign[arm] * v.handover_grip, 0.0)
         grip = v.obj_pos + offset[:, None] * v.obj_axis
         grip_z = grip[:, 2].clamp(min=c.min_tcp_height)
-        above = torch.stack([grip[:, 0], grip[:, 1], grip_z + c.approach_height], -1)
+        far = (grip[:, :2] - tcp[:, :2]).norm(dim=-1).clamp(max=c.travel_clearance)
+        above = torch.stack([grip[:, 0], grip[:, 1], grip_z + c.approach_height + far], -1)
         at_grip = torch.stack([grip[:, 0], grip[:, 1], grip_z], -1)
         lift = torch.stack([tcp[:, 0], tcp[:, 1], torch.full_like(grip_z, c.carry_height)], -1)
         steps = (
@@ -394,7 +416,8 @@ class ScriptedExpert:
         tcp = v.tcp[self._ar, arm]
         goal = v.obj_goal
         above = goal.clone()
-        above[:, 2] = goal[:, 2].clamp(min=c.carry_height)
+        far = (goal[:, :2] - v.obj_pos[:, :2]).norm(dim=-1).clamp(max=c.travel_clearance)
+        above[:, 2] = goal[:, 2].clamp(min=c.carry_height) + far
         down = goal.clone()
         down[:, 2] = torch.where(self.hold_plan, goal[:, 2], self.rest_z + c.place_clearance)
         up = torch.stack([tcp[:, 0], tcp[:, 1], v.obj_pos[:, 2] + c.retreat_height], -1)
@@ -463,6 +486,7 @@ class _View:
     goal_table: torch.Tensor  # (N, K)
     air: torch.Tensor  # (N, K) bool: goal above the resting height
     rest: torch.Tensor  # (N, 2, 3) rest waypoint per arm
+    base: torch.Tensor  # (2, 2) nominal arm base xy
     handover_grip: torch.Tensor  # (N,) grip distance from the block centre in a handover
     obj_pos: torch.Tensor  # (N, 3) current block of each world
     obj_axis: torch.Tensor  # (N, 3)
