@@ -310,9 +310,10 @@ class ScriptedExpert:
         blocked_arm = (needs & arm_busy[:, None, :]).any(-1)
         candidate = v.unfinished & ~held_obj
         available = candidate & ~blocked_arm
-        # An arm holding a block at its air goal lets go when a candidate needs it and nothing else is left.
+        # An arm holding a block at its air goal lets go when nothing else is left but a block with a goal
+        # on the table that needs it (two air goals of one arm cannot both be held).
         stuck = idle & ~available.any(-1) & candidate.any(-1)
-        release = stuck[:, None] & (needs & candidate[..., None]).any(1)
+        release = stuck[:, None] & (needs & (candidate & ~v.air)[..., None]).any(1)
         self.held = torch.where(release, NO_OBJECT, self.held)
         handover = v.table != v.goal_table
         rank = torch.where(handover, 0.0 if c.handover_first else 1.0, 1.0 if c.handover_first else 0.0)
