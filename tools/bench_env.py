@@ -32,7 +32,7 @@ import warp as wp
 
 from bimanual_newton import BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
 from scenes.scene import SceneConfig
-from tools.bench_sim import add_timing_args, kernel_profile, time_steps
+from tools.bench_sim import add_timing_args, kernel_profile, time_steps, world_counts
 
 ACTION_POOL = 16
 """Distinct random action batches cycled through while timing."""
@@ -157,9 +157,7 @@ def main(argv=None):
         raise SystemExit(f"--objects must be in [1, {max_objects}], got {args.objects}")
     if args.steps < 1 or args.repeats < 1 or args.warmup < 1:
         raise SystemExit("--steps, --repeats and --warmup must be >= 1 (warm-up captures the CUDA graphs)")
-    sizes = [int(s) for s in args.num_envs.split(",") if s]
-    if any(s < 1 for s in sizes):
-        raise SystemExit(f"--num-envs entries must be >= 1, got {args.num_envs}")
+    sizes = world_counts(args.num_envs)
     rows = []
     for n in sizes:
         print(f"[bench_env] {n} worlds, {args.objects} blocks ...", flush=True)

@@ -112,6 +112,17 @@ def add_timing_args(p: argparse.ArgumentParser):
     p.add_argument("--warmup", type=int, default=3)
 
 
+def world_counts(text: str) -> list[int]:
+    """``--num-envs`` "1024,4096" -> [1024, 4096]; every entry >= 1."""
+    try:
+        sizes = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise SystemExit(f"--num-envs must be comma-separated integers, got {text!r}") from None
+    if not sizes or any(s < 1 for s in sizes):
+        raise SystemExit(f"--num-envs entries must be >= 1, got {text!r}")
+    return sizes
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_timing_args(p)
@@ -131,9 +142,7 @@ def main(argv=None):
                       contacts_per_world=args.contacts_per_world, solver_iterations=args.iterations, ls_iterations=args.ls_iterations,
                       substeps=args.substeps, dt=args.dt)
     scene_cfg = SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions))
-    sizes = [int(s) for s in args.num_envs.split(",") if s]
-    if any(s < 1 for s in sizes):
-        raise SystemExit(f"--num-envs entries must be >= 1, got {args.num_envs}")
+    sizes = world_counts(args.num_envs)
     rows = []
     for n in sizes:
         print(f"[bench_sim] {n} worlds, {args.objects} blocks, {sim_cfg.cone}/{sim_cfg.solver_iterations} it ...", flush=True)
