@@ -121,8 +121,9 @@ class ExpertConfig:
     """The giver's TCP must be slower than this [m/s] before the receiver descends."""
     lost_distance: float = 0.15
     """A carried block farther than this from its carrier's TCP was dropped [m]."""
-    air_goal_height: float = 0.02
-    """A goal this far above the resting height is an air goal [m]."""
+    air_goal_height: float = 0.03
+    """A goal more than this above the resting height is an air goal, held there; a lower one is met by
+    setting the block on the table below it (within d_eps = 0.05 m) [m]."""
     max_attempts: int = 3
     """After this many picks a block goes to the back of the queue."""
     handover_first: bool = False
@@ -196,7 +197,9 @@ class ScriptedExpert:
     # --- public API -----------------------------------------------------------------
     def reset(self, mask: torch.Tensor | None = None):
         """Forget the plan of the worlds in ``mask`` (N,) bool (all if None), e.g. ``terminated | truncated``."""
-        m = torch.ones(self.num_envs, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device).bool()
+        if mask is None:
+            mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        m = mask.to(self.device).bool()
         self.phase = torch.where(m, int(Phase.IDLE), self.phase)
         self.timer = torch.where(m, 0, self.timer)
         self.handover = self.handover & ~m
@@ -372,7 +375,8 @@ class ScriptedExpert:
             done = done | (m & reached)
         # A block that stayed behind failed the pick; a handover's receiver waits open above the gap.
         lifting = self.phase == Phase.PICK_LIFT
-        came_along = ((v.obj_pos - tcp).norm(dim=-1) < c.lost_distance) & (v.obj_pos[:, 2] > self.rest_z + c.lift_clearance)
+        lifted = v.obj_pos[:, 2] > self.rest_z + c.lift_clearance
+        came_along = ((v.obj_pos - tcp).norm(dim=-1) < c.lost_distance) & lifted
         fail = fail | (lifting & (done | (self.timer + 1 >= self._timeout[Phase.PICK_LIFT])) & ~came_along)
         in_pick = _any_phase(self.phase, PICK_PHASES) & self.handover
         wp, finger = _command(wp, finger, in_pick, 1 - arm, self._receiver_wait(v, 1 - arm), 1.0)
@@ -426,12 +430,12 @@ class ScriptedExpert:
         wp, finger = _command(wp, finger, m, arm, tcp + above - v.obj_pos, -1.0)
         reached_above = m & ((v.obj_pos - above).norm(dim=-1) < c.move_tolerance)
         done = done | reached_above
-        # Decide on entering PLACE_DESCEND: hold an air goal when no other unfinished block needs this arm.
+        # Decided until PLACE_DESCEND starts: hold an air goal when no other unfinished block needs this arm.
         needs = self._needs_arm(v)[self._ar, :, arm]  # (N, K)
         others = v.unfinished & (self.attempts < c.max_attempts)
         others[self._ar, self.obj] = False
         hold = v.air[self._ar, self.obj] & ~(others & needs).any(-1)
-        self.hold_plan = torch.where(reached_above, hold, self.hold_plan)
+        self.hold_plan = torch.where(m, hold, self.hold_plan)
         m = self.phase == Phase.PLACE_DESCEND
         wp, finger = _command(wp, finger, m, arm, tcp + down - v.obj_pos, -1.0)
         done = done | (m & ((v.obj_pos - down).norm(dim=-1) < c.fine_tolerance))

@@ -17,7 +17,7 @@ from bimanual_newton.expert import ScriptedExpert, _long_axis
 from tools.demo import run_episodes, task_config
 
 NUM_WORLDS = 2
-SEED = 3
+SEED = 0
 MAX_STEPS = 60
 
 
