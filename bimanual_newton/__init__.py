@@ -11,6 +11,7 @@ Public API::
 from .arm_ik import ArmIK, IKConfig
 from .config import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig
 from .env import BimanualEnv, Observation, make_env
+from .expert import ExpertConfig, ScriptedExpert
 from .sim import SimConfig, Simulation, resolve_device
 from .vecenv import RslRlVecEnv
 
@@ -20,9 +21,11 @@ __all__ = [
     "BimanualEnv",
     "CurriculumConfig",
     "EnvConfig",
+    "ExpertConfig",
     "IKConfig",
     "Observation",
     "RslRlVecEnv",
+    "ScriptedExpert",
     "SimConfig",
     "Simulation",
     "TaskConfig",

@@ -20,7 +20,17 @@ targets so that the filtered target lands on the waypoint; a phase ends when its
 within a tolerance or after a timeout, so the machine never deadlocks. Carried blocks are steered
 by their own position (waypoint = tcp + target - block), which absorbs the grasp offset. A block
 with an air goal is held there when no other unfinished block needs its arm (else it is set down
-below its goal). An arm with nothing to do waits at a rest pose above its table.
+below its goal). An arm with nothing to do waits at a rest pose above its table. Waypoints move
+at most ``travel_step`` per step horizontally and ``outward_step`` away from the arm's base, since
+the env's IK sags the TCP by up to ~10 cm on fast outward moves (see ``ExpertConfig.outward_step``).
+
+Measured (CPU, 2 worlds per seed, gap 0.10 m unless named): 1 block local 30/30 episodes (mean 25
+control steps), handover 30/30 (47) and 12/12 at gaps 0.2 and 0.3 m; 2 blocks local, handover,
+mixed 12/12 each; 4 blocks mixed 6/6 (local first 141 steps, handover first 155), handover 4/4,
+local 3/4 (the failure had two air goals on one table); 8 blocks 2/6 (2/4 without that).
+Limits: blocks are only ordered, never parked aside, so a cycle of blocks lying on each other's
+goals (common with 8 blocks) is not resolved; two goals in the air on one table cannot both be
+held; a carried block can still knock another one off the table.
 
     expert = ScriptedExpert(env)
     obs = env.reset()
@@ -72,7 +82,6 @@ class Phase(IntEnum):
 
 PICK_PHASES = (Phase.PICK_ABOVE, Phase.PICK_DESCEND, Phase.PICK_CLOSE, Phase.PICK_LIFT)
 HANDOVER_PHASES = (Phase.HANDOVER_CARRY, Phase.HANDOVER_DESCEND, Phase.HANDOVER_CLOSE, Phase.HANDOVER_RELEASE)
-PLACE_PHASES = (Phase.PLACE_ABOVE, Phase.PLACE_DESCEND, Phase.PLACE_RELEASE, Phase.PLACE_RETREAT)
 
 
 @dataclass(frozen=True)
@@ -265,7 +274,6 @@ class ScriptedExpert:
         v = _View()
         v.tcp = robot[..., spaces.TCP_POS]
         v.tcp_speed = robot[..., spaces.TCP_VEL].norm(dim=-1)
-        v.width = robot[..., spaces.FINGER_WIDTH]
         v.pos = objects[..., spaces.OBJ_POS]
         v.axis = _long_axis(objects[..., spaces.OBJ_QUAT])
         v.goal = obs.desired_goal.to(self.device)
@@ -481,7 +489,6 @@ class _View:
 
     tcp: torch.Tensor  # (N, 2, 3)
     tcp_speed: torch.Tensor  # (N, 2)
-    width: torch.Tensor  # (N, 2) finger opening
     pos: torch.Tensor  # (N, K, 3) block centres
     axis: torch.Tensor  # (N, K, 3) unit long axis, x >= 0
     goal: torch.Tensor  # (N, K, 3)

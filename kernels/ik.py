@@ -132,7 +132,7 @@ def solve_tcp_ik(
     """One thread per (world, arm): joint targets that bring the TCP to its target pose.
 
     Targets stay inside the joint limits and within one control period's travel at the
-    joint velocity limits of the current angles.
+    joint velocity limits of the current angles (the step is scaled as a whole, keeping its direction).
     """
     w, arm = wp.tid()
     start = arm_q_start[w, arm]
@@ -145,9 +145,13 @@ def solve_tcp_ik(
         dq = dls_step(base, q, dh, tcp_in_link7, tcp_target_pos[w, arm], tcp_target_rot[w, arm], damping)
         for i in range(7):
             q[i] = wp.clamp(q[i] + dq[i], joint_lower[i], joint_upper[i])
+    # Scale the whole step so the fastest joint moves at its limit: clipping joints one by one
+    # would bend the TCP path (the hand sagged 6-14 cm on fast moves away from the base).
+    ratio = float(1.0)
     for i in range(7):
-        step = wp.clamp(q[i] - q0[i], -max_joint_step[i], max_joint_step[i])
-        joint_target_q[start + i] = wp.clamp(q0[i] + step, joint_lower[i], joint_upper[i])
+        ratio = wp.max(ratio, wp.abs(q[i] - q0[i]) / max_joint_step[i])
+    for i in range(7):
+        joint_target_q[start + i] = wp.clamp(q0[i] + (q[i] - q0[i]) / ratio, joint_lower[i], joint_upper[i])
 
 
 @wp.kernel

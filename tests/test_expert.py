@@ -1,8 +1,9 @@
 """The scripted expert solves 1-block tasks in our physics (CPU, 2 worlds, fixed seed).
 
 End-to-end: the real env (IK, SolverMuJoCo, task kernels) driven by ``ScriptedExpert`` through
-``tools.demo.run_episodes``. A 1-block local episode takes ~25-30 control steps, a 1-block
-handover at gap 0.10 m ~45 (limit 100 per block); we require success within 60.
+``tools.demo.run_episodes``. A 1-block local episode takes ~25 control steps (6-37 over
+30 episodes), a 1-block handover at gap 0.10 m ~47 (40-56); the limit is 100 per block, we
+require success within 60.
 """
 
 from __future__ import annotations

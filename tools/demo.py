@@ -7,13 +7,15 @@ other table) or ``mixed`` (opposite-goal probability ``CurriculumConfig.opposite
 ``--objects`` blocks per episode, ``--gap`` the table gap (+ up to 1 cm jitter per world).
 Runs ``--episodes`` episodes (default: one per world; each world contributes its first
 episodes) and prints one line per episode (world, success, control steps, blocks, handovers
-in the episode and handovers the expert completed), then the success rate and mean length.
+in the episode, handovers the expert completed, goals too high to be met by a block set on the
+table), then the success rate, also over the solvable episodes (at most one such high goal per
+table: a hand can hold only one block in the air), and the mean length of the successes.
 ``--export-usd PATH`` records the rollout of ``--usd-worlds`` with ``tools.export_usd.UsdRecorder``
 (one frame per control step) and writes it when done.
 
-Success: every episode line says ``success 1``; a 1-block local episode takes ~25 control
-steps, a 1-block handover ~45 (the time limit is 100 per block); the last line names the USD
-file and its prim count when ``--export-usd`` is given.
+Success: every episode line says ``success 1``; a 1-block local episode takes ~25 control steps,
+a 1-block handover ~47 (the time limit is 100 per block; CPU, 2 worlds: ~0.2-0.35 s per step);
+the last line names the USD file and its prim count when ``--export-usd`` is given.
 
     python -m tools.demo --device cpu --num-envs 2 --task handover --export-usd demo.usda
     python -m tools.demo --device cpu --num-envs 2 --task local --objects 2 --episodes 4
