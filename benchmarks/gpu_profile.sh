@@ -9,5 +9,10 @@ simb() { echo "== bench_sim $*"; python -m tools.bench_sim --device cuda --num-e
 if [ "${1:-}" = "min" ]; then envb --num-envs 4096 --steps 5 --repeats 3; exit 0; fi
 envb --num-envs 4096 --steps 10 --repeats 3 --profile
 simb --profile
-[ "${1:-}" = "more" ] && { simb --objects 0; envb --num-envs 1024,8192 --steps 10 --repeats 3; }
+demo() { echo "== demo $*"; python -m tools.demo --device cuda --num-envs 4096 --quiet "$@" 2>&1 | grep -v "^Module" | tee -a "$OUT/demo.log" | tail -4; }
+[ "${1:-}" = "more" ] && {
+  simb --objects 0; envb --num-envs 1024,8192 --steps 10 --repeats 3
+  demo --task local --objects 1; demo --task handover --objects 1 --gap 0.30
+  for n in 2 4 8; do demo --task mixed --objects $n; done
+}
 exit 0
