@@ -10,6 +10,8 @@ with is in ``info["final_observation"]``.
 
 from __future__ import annotations
 
+import contextlib
+
 from dataclasses import dataclass
 
 import torch
@@ -200,7 +202,7 @@ class BimanualEnv:
 
     # --- one control step -----------------------------------------------------------
     def _scoped_stream(self):
-        return _EnvStream(self._torch_stream, self._stream) if self._stream is not None else _NullContext()
+        return _EnvStream(self._torch_stream, self._stream) if self._stream is not None else contextlib.nullcontext()
 
     def _step_body(self):
         cfg, sim, idx = self.config, self.sim, self.sim.scene.indices
@@ -218,9 +220,8 @@ class BimanualEnv:
         self.ik.forward()
         self._update_tcp_motion(self._no_worlds, update_unmasked=True)
         self._evaluate_task()
-        self._compute_observations(self.obs_buf)
-        for src, dst in zip(self.obs_buf.arrays(), self.final_obs_buf.arrays()):
-            wp.copy(dst, src)
+        # The observation each world ended this step with; _reset_worlds then writes obs_buf for all.
+        self._compute_observations(self.final_obs_buf)
         self._reset_worlds(self.done, count_finished=True)
 
     def _evaluate_task(self):
@@ -289,14 +290,6 @@ class _EnvStream:
     def __exit__(self, *exc):
         self.scoped.__exit__(*exc)
         self.caller.wait_stream(self.torch_stream)
-        return False
-
-
-class _NullContext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
         return False
 
 
