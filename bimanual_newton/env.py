@@ -139,6 +139,7 @@ class BimanualEnv:
             "episode_length": wp.to_torch(self.episode_length),
             "final_observation": self._final_obs,
             "curriculum": wp.to_torch(self.curriculum),
+            "table_gap": wp.to_torch(self.sim.table_gap),  # of the episode now running
         }
         # On CUDA the env works on a stream of its own: CUDA cannot capture a graph on torch's
         # legacy default stream. Device-side waits order it with the caller's stream (no host sync).

@@ -104,3 +104,36 @@ def test_ik_moves_tcp_by_the_commanded_displacement(env):
     tcp = env.ik.forward().numpy()[..., :3]
     assert np.abs(tcp - target).max() < 5e-3, np.abs(tcp - target).max(axis=-1)
     assert np.abs(hands[..., 2] - (tcp[..., 2] + 0.1034)).max() < 2e-3  # hand points down, TCP 10.34 cm below
+
+
+def test_final_observation_is_the_state_each_world_ended_in(env):
+    """World 0 hits its time limit and restarts inside ``step``: ``final_observation`` holds the
+    state it ended in (the solver's body poses, which a reset does not rewrite), while ``obs``
+    already shows the new episode. World 1 goes on, so its final and current observations agree."""
+    env.reset()
+    env.step(torch.rand(2, ACTION_DIM) * 2 - 1)
+    limit = env.config.task.steps_per_object * int(env.num_objects.numpy()[0])
+    steps = env.episode_step.numpy()
+    steps[0] = limit - 1
+    env.episode_step.assign(steps)
+    goals_before = env.goals.numpy().copy()
+    obs, _, terminated, truncated, info = env.step(torch.zeros(2, ACTION_DIM))
+    assert truncated.tolist() == [True, False] and not terminated.any()
+    assert info["episode_length"][0] == limit
+    final = info["final_observation"]
+    for name, tensor in final.as_dict().items():
+        assert torch.equal(tensor[1], getattr(obs, name)[1]), name
+
+    idx, top = env.sim.scene.indices, env.config.scene.table_top
+    origin = np.array([0.0, 0.0, top])
+    body_q = env.sim.state_0.body_q.numpy()
+    active = final.object_mask[0].numpy().astype(bool)
+    blocks = body_q[idx.object_body.numpy()[0]][:, :3] - origin
+    assert np.allclose(final.achieved_goal[0].numpy()[active], blocks[active], atol=1e-5)
+    assert np.allclose(final.desired_goal[0].numpy()[active], (goals_before[0] - origin)[active], atol=1e-6)
+    hands = body_q[idx.hand_body.numpy()[0]][:, :3] - origin
+    assert np.abs(final.robot[0, :, 2].numpy() - (hands[:, 2] - 0.1034)).max() < 2e-3
+    new_goals = env.goals.numpy()[0] - origin
+    assert np.allclose(obs.desired_goal[0].numpy()[active], new_goals[active], atol=1e-6)
+    assert not np.allclose(obs.desired_goal[0].numpy(), final.desired_goal[0].numpy())
+    assert info["table_gap"].data_ptr() == env.sim.table_gap.ptr
