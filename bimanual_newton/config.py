@@ -69,7 +69,9 @@ class TaskConfig:
     goal_region: tuple[float, float, float] = (0.4, 0.3, 0.2)
     """Goal box per table (x, y, height above the resting height), centred on the table."""
     air_goal_prob: float = 0.5
-    """Chance that a goal on the object's own table is in the air (handover goals rest on the table)."""
+    """Chance that a goal on the object's own table is in the air (handover goals rest on the table).
+    At most one goal per table is in the air (one hand holds it), so with several local goals on a
+    table the first one that draws "air" takes it."""
     object_yaw_noise: float = 0.3
     """Initial block yaw is uniform in +-this about the across-the-gap axis."""
     base_position_noise: float = 0.02

@@ -177,6 +177,7 @@ def sample_episodes_kernel(
     start_slot = ivec16()
     goal_slot = ivec16()
     air_height = fvec16()
+    air_used = wp.vec2i(0, 0)
     handovers = int(0)
     for k in range(n):
         t = wp.randi(state, 0, 2)
@@ -194,9 +195,11 @@ def sample_episodes_kernel(
         s = pick_free_slot(wp.randf(state), goal_mask[g], goal_slots)
         goal_mask[g] = goal_mask[g] | (1 << s)
         goal_slot[k] = s
-        air = wp.randf(state) < air_goal_prob
+        # At most one goal in the air per table: its arm must still hold the block at the end.
+        air = wp.randf(state) < air_goal_prob and g == t and air_used[g] == 0
         height = goal_region[2] * wp.randf(state)
-        air_height[k] = wp.where(air and g == t, height, 0.0)
+        air_height[k] = wp.where(air, height, 0.0)
+        air_used[g] = air_used[g] + wp.where(air, 1, 0)
         handovers += wp.where(g != t, 1, 0)
         object_table[w, k] = t
         goal_table[w, k] = g

@@ -112,7 +112,12 @@ def yaw_of(quat):
 # --- goal statistics -------------------------------------------------------------------
 @pytest.mark.parametrize("p", [0.2, 0.8])
 def test_opposite_and_air_goal_fractions(harness, p):
-    opposite = air = local = trials = 0
+    """Opposite goals with probability p; each table with m local goals has one goal in the air
+    with probability 1 - (1 - q)^m (each local goal draws "air" with q, the first one takes it)
+    and never two."""
+    opposite = trials = 0
+    tables_with_air = np.zeros(4, int)  # by number m of local goals on the table
+    tables = np.zeros(4, int)
     for _ in range(8):  # 8 resets x 256 worlds x 3 objects = 6144 goals
         r = harness.reset(curriculum=(0.1, p, 3.0))
         assert (r["num_objects"] == 3).all()
@@ -123,10 +128,18 @@ def test_opposite_and_air_goal_fractions(harness, p):
         assert (r["num_handovers"] == handover.sum(1)).all()
         opposite += handover.sum()
         trials += active.sum()
-        local += (active & ~handover).sum()
-        air += (active & ~handover & in_air).sum()
+        for t in range(2):
+            local = active & ~handover & (r["goal_table"] == t)
+            air = (local & in_air).sum(1)
+            assert air.max() <= 1, "two goals in the air on one table"
+            m = local.sum(1)
+            np.add.at(tables, m, 1)
+            np.add.at(tables_with_air, m, air)
     assert within_band(opposite, trials, p), (opposite, trials, p)
-    assert within_band(air, local, TaskConfig().air_goal_prob), (air, local)
+    q = TaskConfig().air_goal_prob
+    for m in range(1, 4):
+        if tables[m]:
+            assert within_band(tables_with_air[m], tables[m], 1 - (1 - q) ** m), (m, tables_with_air[m], tables[m])
 
 
 def test_object_count_distribution(harness):
