@@ -7,13 +7,14 @@ nothing about tasks or rewards; the env drives it through these buffers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import mujoco_warp
 import numpy as np
 import warp as wp
 
 import newton
-from kernels.diagnostics import accumulate_overflow
+from kernels.diagnostics import accumulate_solver_health
 from kernels.layout import apply_world_layout, hold_parked_objects
 from scenes.scene import NUM_ARMS, Scene
 
@@ -60,6 +61,27 @@ class SimConfig:
         return self.dt * self.substeps
 
 
+_OVERFLOW = mujoco_warp.OverflowType
+CONVERGENCE_BITS = int(_OVERFLOW.ITERATIONS | _OVERFLOW.LS_ITERATIONS)
+"""Solver or line-search iteration limit reached: the step is approximate, not invalid."""
+CAPACITY_BITS = ~CONVERGENCE_BITS & ~int(_OVERFLOW.CONTACT_MATCH | _OVERFLOW.TACTILE)
+"""A buffer was too small (constraint rows, contacts, broad/narrow phase, ...): results are not physical."""
+
+
+@dataclass
+class SolverHealth:
+    """What the solver went through since the last read (:meth:`Simulation.read_health`)."""
+
+    overflow: dict[int, int] = field(default_factory=dict)
+    """Worlds whose capacity overflowed: {world: bits} (``CAPACITY_BITS`` only)."""
+    unconverged_worlds: int = 0
+    """Worlds that hit the solver or line-search iteration limit at least once."""
+    peak_rows: int = 0
+    """Most constraint rows in one world at one substep (capacity ``constraints_per_world``)."""
+    peak_contacts: int = 0
+    """Most contacts in all worlds together at one substep (capacity N x ``contacts_per_world``)."""
+
+
 def resolve_device(device: str | None) -> str:
     """``"cuda"`` when a GPU is there and nothing was asked for, else what was asked for."""
     if device in (None, "auto"):
@@ -98,8 +120,13 @@ class Simulation:
         self.state_1 = model.state()
         self.control = model.control()
         wp.copy(self.control.joint_target_q, model.joint_target_q)
+        # Overflows are accumulated on the device and reported by read_health(); per-thread
+        # printf warnings from thousands of worlds would flood the log and slow the step.
+        self.solver.mjw_model.opt.warn_overflow = 0
         self.observables = self.solver.observables({self.solver.ObservableKind.OVERFLOW})
         self.overflow_seen = wp.zeros(self.num_worlds, dtype=wp.int32, device=self.device)
+        self.peak_rows = wp.zeros(self.num_worlds, dtype=wp.int32, device=self.device)
+        self.peak_contacts = wp.zeros(1, dtype=wp.int32, device=self.device)
 
         cfg = scene.config
         n, k = self.num_worlds, cfg.max_objects
@@ -154,8 +181,9 @@ class Simulation:
         self.hold_parked_objects()
         for _ in range(self.config.substeps):
             self.solver.step(self.state_0, self.state_1, self.control, None, self.config.dt, observables=self.observables)
-            wp.launch(accumulate_overflow, dim=self.num_worlds, inputs=[self.observables.overflow],
-                      outputs=[self.overflow_seen], device=self.device)
+            d = self.solver.mjw_data
+            wp.launch(accumulate_solver_health, dim=self.num_worlds, inputs=[self.observables.overflow, d.nefc, d.nacon],
+                      outputs=[self.overflow_seen, self.peak_rows, self.peak_contacts], device=self.device)
             self.state_0, self.state_1 = self.state_1, self.state_0
 
     def step(self):
@@ -194,15 +222,26 @@ class Simulation:
         newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0)
 
     # --- diagnostics --------------------------------------------------------------------
-    def overflowed_worlds(self, clear: bool = True) -> dict[int, int]:
-        """Worlds whose contact/constraint capacity overflowed since the last call: {world: bits}.
+    def read_health(self, clear: bool = True) -> SolverHealth:
+        """Overflows, iteration limits and peak buffer use since the last call.
 
-        Reads one small array from the device (a sync); call it between rollouts, not per step.
+        Reads small arrays from the device (a sync); call it between rollouts, not per step.
         """
         bits = self.overflow_seen.numpy()
+        health = SolverHealth(
+            overflow={int(w): int(bits[w] & CAPACITY_BITS) for w in np.flatnonzero(bits & CAPACITY_BITS)},
+            unconverged_worlds=int(np.count_nonzero(bits & CONVERGENCE_BITS)),
+            peak_rows=int(self.peak_rows.numpy().max()),
+            peak_contacts=int(self.peak_contacts.numpy()[0]),
+        )
         if clear:
-            self.overflow_seen.zero_()
-        return {int(w): int(bits[w]) for w in np.flatnonzero(bits)}
+            for a in (self.overflow_seen, self.peak_rows, self.peak_contacts):
+                a.zero_()
+        return health
+
+    def overflowed_worlds(self, clear: bool = True) -> dict[int, int]:
+        """Worlds whose contact/constraint capacity overflowed since the last read: {world: bits}."""
+        return self.read_health(clear).overflow
 
     def check_capacity(self):
         """Raise if any world overflowed (results of overflowing steps are not physical)."""

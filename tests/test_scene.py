@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import mujoco_warp
 import numpy as np
 import pytest
 
-from bimanual_newton.sim import Simulation
+from bimanual_newton.sim import SimConfig, Simulation
 from scenes.scene import arm_base_xform, build_scene, resting_block_poses, table_xform
 
 
@@ -63,7 +64,26 @@ def test_two_worlds_step_one_second_without_nan(cpu_scene_2):
         sim.step()
     q, body_q = sim.state_0.joint_q.numpy(), sim.state_0.body_q.numpy()
     assert np.isfinite(q).all() and np.isfinite(body_q).all()
-    assert sim.overflowed_worlds() == {}
+    health = sim.read_health()
+    assert health.overflow == {}
+    assert 0 < health.peak_rows <= sim.config.constraints_per_world
+    assert 0 < health.peak_contacts <= sim.num_worlds * sim.config.contacts_per_world
+    assert sim.read_health().peak_rows == 0  # read_health cleared the peaks
     blocks = body_q[sim.scene.indices.object_body.numpy()]
     resting = sim.scene.config.table_top + 0.5 * sim.scene.config.object_size[1]
     assert np.abs(blocks[..., 2] - resting).max() < 2e-3  # all 8 blocks per world rest on the tables
+
+
+def test_too_few_constraint_rows_is_reported_as_overflow(cpu_scene_2):
+    """8 resting blocks need ~130 rows per world: 40 overflow in every world, and the peak shows the need."""
+    sim = Simulation(cpu_scene_2, SimConfig(constraints_per_world=40))
+    sim.place_blocks(resting_block_poses(sim.scene.config, 8))
+    sim.step()
+    health = sim.read_health(clear=False)
+    assert set(health.overflow) == {0, 1}
+    assert all(bits & int(mujoco_warp.OverflowType.NEFC) for bits in health.overflow.values())
+    assert health.peak_rows > 40
+    assert sim.overflowed_worlds() == health.overflow
+    with pytest.raises(RuntimeError, match="constraints_per_world"):
+        sim.step()
+        sim.check_capacity()

@@ -32,7 +32,7 @@ import warp as wp
 
 from bimanual_newton import BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
 from scenes.scene import SceneConfig
-from tools.bench_sim import add_timing_args, kernel_profile, time_steps, world_counts
+from tools.bench_sim import add_timing_args, health_fields, health_line, kernel_profile, time_steps, world_counts
 
 ACTION_POOL = 16
 """Distinct random action batches cycled through while timing."""
@@ -122,7 +122,7 @@ def bench(num_worlds: int, args) -> dict:
         "build_s": build_s,
         "warmup_and_timing_s": total_s,
         "nan": bool(np.isnan(q).any() or np.isnan(obs).any()),
-        "overflow_worlds": len(sim.overflowed_worlds()),
+        **health_fields(sim.read_health(), sim.config, num_worlds),
         "env_cuda_graph": env.use_graph,
         "physics_cuda_graph": sim._graph is not None,
         "sim": asdict(sim.config),
@@ -166,7 +166,8 @@ def main(argv=None):
         print(f"[bench_env]   env {r['env_control_steps_per_s']:,.0f} control steps/s, physics "
               f"{r['physics_control_steps_per_s']:,.0f}; env/physics {r['ratio']:.3f} (overhead "
               f"{r['overhead_pct']:.1f} %), reset {r['reset_ms']:.1f} ms (spread {r['env_spread']:.1%} / "
-              f"{r['physics_spread']:.1%}, nan={r['nan']}, overflow worlds={r['overflow_worlds']})", flush=True)
+              f"{r['physics_spread']:.1%}, nan={r['nan']})", flush=True)
+        print(f"[bench_env]   {health_line(r)}", flush=True)
         if args.out:
             with open(args.out, "a") as f:
                 f.write(json.dumps(r) + "\n")

@@ -21,7 +21,7 @@ from dataclasses import asdict, replace
 import numpy as np
 import warp as wp
 
-from bimanual_newton.sim import SimConfig, Simulation, resolve_device
+from bimanual_newton.sim import SimConfig, SolverHealth, Simulation, resolve_device
 from scenes.panda import PandaConfig
 from scenes.scene import SceneConfig, build_scene, resting_block_poses
 
@@ -65,6 +65,25 @@ def kernel_profile(sim: Simulation, steps: int, top: int = 15) -> list[tuple[str
     return rows[:top]
 
 
+def health_fields(health: SolverHealth, cfg: SimConfig, num_worlds: int) -> dict:
+    """Result fields of a :class:`SolverHealth`: overflows, iteration limits, peak buffer use."""
+    return {
+        "overflow_worlds": len(health.overflow),
+        "overflow_bits": int(np.bitwise_or.reduce(list(health.overflow.values()) or [0])),
+        "unconverged_worlds": health.unconverged_worlds,
+        "peak_rows_per_world": health.peak_rows,
+        "rows_capacity": cfg.constraints_per_world,
+        "peak_contacts_per_world_mean": health.peak_contacts / num_worlds,
+        "contacts_capacity": cfg.contacts_per_world,
+    }
+
+
+def health_line(r: dict) -> str:
+    return (f"overflow worlds={r['overflow_worlds']} (bits {r['overflow_bits']:#x}), iteration-limit worlds="
+            f"{r['unconverged_worlds']}, peak rows {r['peak_rows_per_world']}/{r['rows_capacity']} per world, "
+            f"peak contacts {r['peak_contacts_per_world_mean']:.1f}/{r['contacts_capacity']} per world")
+
+
 def bench(num_worlds: int, args, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> dict:
     t0 = time.perf_counter()
     sim = make_sim(num_worlds, args.objects, args.device, sim_cfg, scene_cfg)
@@ -74,7 +93,7 @@ def bench(num_worlds: int, args, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> 
     total_s = time.perf_counter() - t0
     median = statistics.median(times)
     q = sim.state_0.joint_q.numpy()
-    overflow = sim.overflowed_worlds()
+    health = sim.read_health()
     result = {
         "device": wp.get_device(sim.device).name,
         "num_worlds": num_worlds,
@@ -86,7 +105,7 @@ def bench(num_worlds: int, args, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> 
         "build_s": build_s,
         "warmup_and_timing_s": total_s,
         "nan": bool(np.isnan(q).any()),
-        "overflow_worlds": len(overflow),
+        **health_fields(health, sim_cfg, num_worlds),
         "cuda_graph": sim.use_graph,
         "sim": asdict(sim_cfg),
         "link_collisions": scene_cfg.panda.link_collisions,
@@ -149,7 +168,8 @@ def main(argv=None):
         r = bench(n, args, sim_cfg, scene_cfg)
         rows.append(r)
         print(f"[bench_sim]   {r['world_substeps_per_s']:,.0f} world-substeps/s, {r['control_steps_per_s']:,.0f} "
-              f"control steps/s (spread {r['spread']:.1%}, nan={r['nan']}, overflow worlds={r['overflow_worlds']})", flush=True)
+              f"control steps/s (spread {r['spread']:.1%}, nan={r['nan']})", flush=True)
+        print(f"[bench_sim]   {health_line(r)}", flush=True)
         if args.out:
             with open(args.out, "a") as f:
                 f.write(json.dumps(r) + "\n")

@@ -8,8 +8,8 @@ other table) or ``mixed`` (opposite-goal probability ``CurriculumConfig.opposite
 Runs ``--episodes`` episodes (default: one per world; each world contributes its first
 episodes) and prints one line per episode (world, success, control steps, blocks, handovers
 in the episode, handovers the expert completed, goals too high to be met by a block set on the
-table), then the success rate, also over the solvable episodes (at most one such high goal per
-table: a hand can hold only one block in the air), and the mean length of the successes.
+table), then the success rate, the mean length of the successes and the solver's health
+(capacity overflows, worlds that hit an iteration limit, peak constraint rows and contacts).
 ``--export-usd PATH`` records the rollout of ``--usd-worlds`` with ``tools.export_usd.UsdRecorder``
 (one frame per control step) and writes it when done.
 
@@ -49,19 +49,15 @@ class Episode:
     expert_handovers: int
     """Handovers the expert completed."""
     high_goals: int
-    """Goals higher above the resting height than d_eps: only a hand holding the block there reaches them."""
-    holdable: bool
-    """At most one high goal per table (one hand each); else no block can be left at one of them
-    (short of stacking blocks), so the episode cannot be solved."""
+    """Goals higher above the resting height than d_eps: only a hand holding the block there reaches
+    them (at most one per table, see ``TaskConfig.air_goal_prob``)."""
 
 
-def high_goals(env, obs) -> tuple[torch.Tensor, torch.Tensor]:
-    """(N,) number of goals more than d_eps above the resting height, and (N,) bool: at most one per table."""
+def high_goals(env, obs) -> torch.Tensor:
+    """(N,) number of goals more than d_eps above the resting height."""
     rest_z = 0.5 * env.config.scene.object_size[1]
     high = (obs.object_mask > 0.5) & (obs.desired_goal[..., 2] > rest_z + env.config.task.success_distance)
-    on_arm1 = obs.desired_goal[..., 0] > 0.0
-    per_table = torch.stack([(high & ~on_arm1).sum(-1), (high & on_arm1).sum(-1)], -1)
-    return high.sum(-1).cpu(), (per_table <= 1).all(-1).cpu()
+    return high.sum(-1).cpu()
 
 
 def task_config(task: str, objects: int, gap: float, seed: int = 0) -> EnvConfig:
@@ -90,7 +86,7 @@ def run_episodes(env, expert: ScriptedExpert, episodes: int, recorder=None) -> l
     expert.reset()
     if recorder is not None:
         recorder.record(env.sim.state_0)
-    high, holdable = high_goals(env, obs)
+    high = high_goals(env, obs)
     finished = torch.zeros(n, dtype=torch.long)
     results: list[list[Episode]] = [[] for _ in range(n)]
     while int(finished.min()) < per_world:
@@ -107,11 +103,9 @@ def run_episodes(env, expert: ScriptedExpert, episodes: int, recorder=None) -> l
             for w in torch.nonzero(done).flatten().tolist():
                 if finished[w] < per_world:
                     results[w].append(Episode(w, bool(terminated[w]), int(length[w]), int(objects[w]),
-                                              int(handovers[w]), int(moved[w]), int(high[w]), bool(holdable[w])))
+                                              int(handovers[w]), int(moved[w]), int(high[w])))
                 finished[w] += 1
-            new_high, new_holdable = high_goals(env, obs)  # the episodes that just started
-            high = torch.where(done, new_high, high)
-            holdable = torch.where(done, new_holdable, holdable)
+            high = torch.where(done, high_goals(env, obs), high)  # the episodes that just started
         expert.reset(terminated | truncated)
     rounds = [results[w][r] for r in range(per_world) for w in range(n)]
     return rounds[:episodes]
@@ -147,16 +141,18 @@ def main(argv: list[str] | None = None):
     if not args.quiet:
         for e in episodes:
             print(f"world {e.world:4d}  success {int(e.success)}  steps {e.length:4d}  objects {e.objects}  "
-                  f"handovers {e.handovers}  expert handovers {e.expert_handovers}  high goals {e.high_goals}"
-                  + ("" if e.holdable else " (two on one table: not solvable by holding)"))
+                  f"handovers {e.handovers}  expert handovers {e.expert_handovers}  high goals {e.high_goals}")
     wins = [e for e in episodes if e.success]
-    solvable = [e for e in episodes if e.holdable]
     mean_len = sum(e.length for e in wins) / max(len(wins), 1)
     steps = len(recorder.frames) - 1 if recorder is not None else None
     print(f"task {args.task}, {args.objects} objects, gap {args.gap:.2f} m: success {len(wins)}/{len(episodes)} "
-          f"= {len(wins) / len(episodes):.2f} ({sum(e.success for e in solvable)}/{len(solvable)} of the solvable), "
+          f"= {len(wins) / len(episodes):.2f}, "
           f"mean steps of successes {mean_len:.1f}; "
           f"build {t1 - t0:.1f} s, rollout {t2 - t1:.1f} s" + (f" ({steps} control steps)" if steps else ""))
+    h = env.sim.read_health()
+    print(f"solver: capacity overflow in {len(h.overflow)} worlds, iteration limit hit in {h.unconverged_worlds} "
+          f"worlds, peak {h.peak_rows}/{env.config.sim.constraints_per_world} constraint rows in a world, peak "
+          f"{h.peak_contacts / env.num_envs:.1f}/{env.config.sim.contacts_per_world} contacts per world (mean)")
     if recorder is not None:
         prims = recorder.save(args.export_usd)
         print(f"wrote {args.export_usd}: {len(recorder.frames)} frames, {prims} prims")
