@@ -3,7 +3,7 @@
 # target: 2M world-substeps/s). After `source .device/setup.sh`. Logs and JSON lines under $OUT.
 # Usage: bash benchmarks/gpu_profile.sh [min|profile|more|all]
 #   min: env step at 4096 only; profile (default): baseline physics, env step and kernel profiles
-#   at 4096, valid pyramidal run; more: blocks 0, env at 1024/8192, expert over 4096 episodes.
+#   at 4096, smaller buffers, pyramidal with its overflow bits; more: blocks 0, env at 1024/8192, expert over 4096 episodes.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 mode=${1:-profile}
@@ -17,7 +17,8 @@ if [ "$mode" = "profile" ] || [ "$mode" = "all" ]; then
   simb --repeats 5
   envb --num-envs 4096 --steps 10 --repeats 3 --profile
   simb --profile
-  simb --cone pyramidal --iterations 10 --constraints-per-world 1400
+  simb --constraints-per-world 320 --contacts-per-world 96
+  simb --cone pyramidal --iterations 10
 fi
 if [ "$mode" = "more" ] || [ "$mode" = "all" ]; then
   demo --task local --objects 1; demo --task handover --objects 1 --gap 0.30
