@@ -20,9 +20,11 @@ if [ "$mode" = "profile" ] || [ "$mode" = "all" ]; then
   simb --constraints-per-world 320 --contacts-per-world 96
   simb --cone pyramidal --iterations 10
 fi
-if [ "$mode" = "more" ] || [ "$mode" = "all" ]; then
+[ "$mode" = "envmore" ] && envb --num-envs 4096 --steps 10 --repeats 3 --profile
+if [ "$mode" = "more" ] || [ "$mode" = "envmore" ] || [ "$mode" = "all" ]; then
   demo --task local --objects 1; demo --task handover --objects 1 --gap 0.30
-  simb --objects 0; envb --num-envs 1024,8192 --steps 10 --repeats 3
+  envb --num-envs 1024,8192 --steps 10 --repeats 3
   for n in 2 4 8; do demo --task mixed --objects $n; done
+  simb --objects 0
 fi
 exit 0

@@ -129,7 +129,7 @@ def bench(num_worlds: int, args) -> dict:
     }
     if args.profile and wp.get_device(dev).is_cuda:
         # Plain launches of the env's step body (what its graph replays) and of the physics alone.
-        stepper, env.use_graph = EnvStepper(env), False
+        stepper, env.use_graph = EnvStepper(env, args.seed), False
         env_rows = kernel_profile(SimpleNamespace(device=dev, simulate=stepper.step), 2, top=10**9)
         env.use_graph = True
         physics_rows = kernel_profile(sim, 2, top=10**9)
