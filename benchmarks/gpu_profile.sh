@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Full env step vs bare physics (issue 3) and where the physics time goes at 4096 worlds (issue 2
 # target: 2M world-substeps/s). After `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_profile.sh [min|profile|more|all]
+# Usage: bash benchmarks/gpu_profile.sh [min|profile|more|envmore|all]
 #   min: env step at 4096 only; profile (default): baseline physics, env step and kernel profiles
-#   at 4096, smaller buffers, pyramidal with its overflow bits; more: blocks 0, env at 1024/8192, expert over 4096 episodes.
+#   at 4096, smaller buffers, pyramidal with its overflow bits; more: expert over 4096 episodes, env at
+#   1024/8192, CCD box collider, blocks 0; envmore: physics and env at 4096, then more.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 mode=${1:-profile}
@@ -20,11 +21,11 @@ if [ "$mode" = "profile" ] || [ "$mode" = "all" ]; then
   simb --constraints-per-world 320 --contacts-per-world 96
   simb --cone pyramidal --iterations 10
 fi
-[ "$mode" = "envmore" ] && envb --num-envs 4096 --steps 10 --repeats 3 --profile
+if [ "$mode" = "envmore" ]; then simb; envb --num-envs 4096 --steps 10 --repeats 3 --profile; fi
 if [ "$mode" = "more" ] || [ "$mode" = "envmore" ] || [ "$mode" = "all" ]; then
   demo --task local --objects 1; demo --task handover --objects 1 --gap 0.30
   envb --num-envs 1024,8192 --steps 10 --repeats 3
   for n in 2 4 8; do demo --task mixed --objects $n; done
-  simb --objects 0
+  simb --box-collider ccd; simb --objects 0
 fi
 exit 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import mujoco
 import mujoco_warp
 import numpy as np
 import warp as wp
@@ -33,6 +34,9 @@ class SimConfig:
     """Friction cone, "elliptic" (grasp-stable) or "pyramidal" (cheaper)."""
     impratio: float = 10.0
     """Frictional-to-normal impedance ratio; higher keeps grasped blocks from creeping."""
+    box_collider: str = "primitive"
+    """Box-box pairs (blocks, tables, finger pads): "primitive" (MuJoCo's box-box routine, ~6x
+    cheaper on the GPU than the general one) or "ccd" (MuJoCo's native convex CCD, fewer points)."""
     contacts_per_world: int = 160
     """MuJoCo contact capacity per world (nconmax)."""
     constraints_per_world: int = 720
@@ -48,6 +52,8 @@ class SimConfig:
                 f"SimConfig.substeps must be even and >= 2 (the double-buffered state must end where it "
                 f"started for graph replays), got {self.substeps}"
             )
+        if self.box_collider not in ("primitive", "ccd"):
+            raise ValueError(f"SimConfig.box_collider must be 'primitive' or 'ccd', got {self.box_collider!r}")
         if self.cone not in ("elliptic", "pyramidal"):
             raise ValueError(f"SimConfig.cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
         for name in ("solver_iterations", "ls_iterations", "contacts_per_world", "constraints_per_world"):
@@ -123,6 +129,9 @@ class Simulation:
         # Overflows are accumulated on the device and reported by read_health(); per-thread
         # printf warnings from thousands of worlds would flood the log and slow the step.
         self.solver.mjw_model.opt.warn_overflow = 0
+        if config.box_collider == "primitive":  # MuJoCo Warp reads this flag when it launches the narrow phase
+            opt = self.solver.mjw_model.opt
+            opt.disableflags = int(opt.disableflags) | int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
         self.observables = self.solver.observables({self.solver.ObservableKind.OVERFLOW})
         self.overflow_seen = wp.zeros(self.num_worlds, dtype=wp.int32, device=self.device)
         self.peak_rows = wp.zeros(self.num_worlds, dtype=wp.int32, device=self.device)

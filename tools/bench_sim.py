@@ -146,6 +146,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_timing_args(p)
     p.add_argument("--cone", default=SimConfig.cone)
+    p.add_argument("--box-collider", default=SimConfig.box_collider, choices=("primitive", "ccd"))
     p.add_argument("--iterations", type=int, default=SimConfig.solver_iterations)
     p.add_argument("--ls-iterations", type=int, default=SimConfig.ls_iterations)
     p.add_argument("--constraints-per-world", type=int, default=SimConfig.constraints_per_world)
@@ -157,7 +158,7 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args(argv)
     args.device = resolve_device(args.device)
-    sim_cfg = replace(SimConfig(), cone=args.cone, constraints_per_world=args.constraints_per_world,
+    sim_cfg = replace(SimConfig(), cone=args.cone, box_collider=args.box_collider, constraints_per_world=args.constraints_per_world,
                       contacts_per_world=args.contacts_per_world, solver_iterations=args.iterations, ls_iterations=args.ls_iterations,
                       substeps=args.substeps, dt=args.dt)
     scene_cfg = SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions))
