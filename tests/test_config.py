@@ -1,0 +1,38 @@
+"""Configuration is data: YAML and dicts fill it, bad values fail early with their name and value."""
+
+from __future__ import annotations
+
+import pytest
+
+from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig
+from bimanual_newton.sim import SimConfig
+
+
+def test_yaml_fills_nested_fields(tmp_path):
+    path = tmp_path / "env.yaml"
+    path.write_text("seed: 7\nsim:\n  substeps: 10\n  box_collider: ccd\ntask:\n  success_distance: 0.04\n"
+                    "curriculum:\n  mode: fixed\n  objects_initial: 2.0\n")
+    cfg = EnvConfig.from_yaml(str(path))
+    assert cfg.seed == 7 and cfg.sim.substeps == 10 and cfg.sim.box_collider == "ccd"
+    assert cfg.task.success_distance == 0.04 and cfg.curriculum.mode == "fixed"
+    assert cfg.curriculum.objects_initial == 2.0
+    assert cfg.sim.dt == SimConfig().dt and cfg.action == EnvConfig().action  # the rest keeps its defaults
+
+
+def test_unknown_keys_are_named():
+    with pytest.raises(ValueError, match=r"unknown EnvConfig.sim keys \['substep'\]"):
+        EnvConfig.from_dict({"sim": {"substep": 10}})
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: SimConfig(substeps=5), "substeps must be even and >= 2.*got 5"),
+    (lambda: SimConfig(cone="cubic"), "cone must be.*'cubic'"),
+    (lambda: SimConfig(box_collider="gjk"), "box_collider must be.*'gjk'"),
+    (lambda: SimConfig(dt=0.05), r"dt must be in \(0, 0.02\] s, got 0.05"),
+    (lambda: TaskConfig(steps_per_object=0), "steps_per_object must be >= 1, got 0"),
+    (lambda: CurriculumConfig(mode="linear"), "mode must be 'success' or 'fixed', got 'linear'"),
+    (lambda: EnvConfig(curriculum=CurriculumConfig(objects_final=9.0)), r"objects_final \(9.0\) exceeds"),
+])
+def test_bad_values_name_themselves(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
