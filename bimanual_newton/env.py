@@ -205,7 +205,8 @@ class BimanualEnv:
     def _scoped_stream(self):
         return _EnvStream(self._torch_stream, self._stream) if self._stream is not None else contextlib.nullcontext()
 
-    def _step_body(self):
+    def _step_body(self, physics: bool = True):
+        """One control step's launches; ``physics=False`` leaves out the substeps (to time the rest)."""
         cfg, sim, idx = self.config, self.sim, self.sim.scene.indices
         dev, n = sim.device, self.num_envs
         a = cfg.action
@@ -217,7 +218,8 @@ class BimanualEnv:
             cfg.scene.table_size[0], cfg.scene.table_top, FINGER_TRAVEL,
         ], outputs=[self.tcp_target, sim.control.joint_target_q])
         self.ik.solve(self.tcp_target, self.tcp_target_rot)
-        sim.simulate()
+        if physics:
+            sim.simulate()
         self.ik.forward()
         self._update_tcp_motion(self._no_worlds, update_unmasked=True)
         self._evaluate_task()

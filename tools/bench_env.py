@@ -6,11 +6,13 @@ the scene's 8 slots all in play), times ``env.reset()``, then warms up and times
 captures its whole step in one CUDA graph on its first step), each run followed by ``--steps`` steps
 of the bare physics of the same scene and state (``Simulation.step``: the substep loop alone, in its
 own CUDA graph), both timed by ``tools.bench_sim.time_steps``. Reports the medians: control steps/s
-of both, the ratio env / physics and the env's overhead over the physics (target: under 10 %), and
-the time of one ``env.reset()``. ``--profile`` (CUDA) adds per-kernel GPU time of one env step and of
+of both, the ratio env / physics, the time of one ``env.reset()``, and the env's own part: the
+step without its substeps (``EnvOwnStepper``, its own graph), timed last, as a share of the env step
+(target: under 10 %). The wall ratio also counts harder physics: the env's random targets keep the
+arms moving, while the bare physics replays hold the last targets and need fewer solver iterations. ``--profile`` (CUDA) adds per-kernel GPU time of one env step and of
 the physics alone, as plain launches. Results are appended as JSON lines to ``--out`` when given.
 
-Success: a table row per N, no NaN, no capacity overflow, overhead under 10 % on CUDA.
+Success: a table row per N, no NaN, no capacity overflow, the env's own part under 10 % on CUDA.
 
     python -m tools.bench_env --device cuda --num-envs 1024,4096,8192
     python -m tools.bench_env --device cuda --num-envs 4096 --profile --out bench_env.jsonl
@@ -52,6 +54,26 @@ class EnvStepper:
     def step(self):
         self.env.step(self.actions[self.count % ACTION_POOL])
         self.count += 1
+
+
+class EnvOwnStepper:
+    """The env's step without the physics substeps (actions, IK, task, observations, resets,
+    curriculum), one CUDA graph per call on CUDA: what the env adds to the physics."""
+
+    def __init__(self, env: BimanualEnv):
+        self.env, self.device, self.graph = env, env.sim.device, None
+
+    def step(self):
+        env = self.env
+        with env._scoped_stream():
+            if not env.use_graph:
+                env._step_body(physics=False)
+                return
+            if self.graph is None:
+                with wp.ScopedCapture(device=self.device, stream=env._stream) as capture:
+                    env._step_body(physics=False)
+                self.graph = capture.graph
+            wp.capture_launch(self.graph, stream=env._stream)
 
 
 def time_resets(env: BimanualEnv, repeats: int) -> list[float]:
@@ -98,10 +120,13 @@ def bench(num_worlds: int, args) -> dict:
         env_times += time_steps(stepper, args.steps, 1, 0)
         physics_times += time_steps(sim, args.steps, 1, 0)
     sim.use_graph = False  # the env drives the physics again
+    # Last: without physics the worlds stand still (and time out), which would change the runs above.
+    own_times = time_steps(EnvOwnStepper(env), args.steps, args.repeats, args.warmup)
     total_s = time.perf_counter() - t0
 
     env_s = statistics.median(env_times) / args.steps
     physics_s = statistics.median(physics_times) / args.steps
+    own_s = statistics.median(own_times) / args.steps
     q = sim.state_0.joint_q.numpy()
     obs = env.obs_buf.policy.numpy()
     result = {
@@ -114,6 +139,8 @@ def bench(num_worlds: int, args) -> dict:
         "physics_step_ms": 1e3 * physics_s,
         "ratio": env_s / physics_s,
         "overhead_pct": 100.0 * (env_s / physics_s - 1.0),
+        "env_own_step_ms": 1e3 * own_s,
+        "env_own_pct_of_env_step": 100.0 * own_s / env_s,
         "reset_ms": 1e3 * statistics.median(reset_times),
         "env_spread": (max(env_times) - min(env_times)) / statistics.median(env_times),
         "physics_spread": (max(physics_times) - min(physics_times)) / statistics.median(physics_times),
@@ -167,16 +194,18 @@ def main(argv=None):
               f"{r['physics_control_steps_per_s']:,.0f}; env/physics {r['ratio']:.3f} (overhead "
               f"{r['overhead_pct']:.1f} %), reset {r['reset_ms']:.1f} ms (spread {r['env_spread']:.1%} / "
               f"{r['physics_spread']:.1%}, nan={r['nan']})", flush=True)
+        print(f"[bench_env]   the env's own part (step without the substeps): {r['env_own_step_ms']:.3f} ms = "
+              f"{r['env_own_pct_of_env_step']:.1f} % of the env step", flush=True)
         print(f"[bench_env]   {health_line(r)}", flush=True)
         if args.out:
             with open(args.out, "a") as f:
                 f.write(json.dumps(r) + "\n")
-    print("\n| device | worlds | blocks | env steps/s | physics steps/s | env/physics | overhead | reset | nan "
+    print("\n| device | worlds | blocks | env steps/s | physics steps/s | env/physics | env's own part | reset | nan "
           "| overflow |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['device']} | {r['num_worlds']} | {r['objects']} | {r['env_control_steps_per_s']:,.0f} | "
-              f"{r['physics_control_steps_per_s']:,.0f} | {r['ratio']:.3f} | {r['overhead_pct']:.1f} % | "
+              f"{r['physics_control_steps_per_s']:,.0f} | {r['ratio']:.3f} | {r['env_own_pct_of_env_step']:.1f} % | "
               f"{r['reset_ms']:.1f} ms | {r['nan']} | {r['overflow_worlds']} |")
 
 
