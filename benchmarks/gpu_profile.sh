@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Full env step vs bare physics (issue 3) and where the physics time goes at 4096 worlds (issue 2
 # target: 2M world-substeps/s). After `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_profile.sh [min|profile|more|envmore|all]
+# Usage: bash benchmarks/gpu_profile.sh [min|profile|more|envmore|owed|all]
 #   min: env step at 4096 only; profile (default): baseline physics, env step and kernel profiles
 #   at 4096, smaller buffers, pyramidal with its overflow bits; more: expert over 4096 episodes, env at
-#   1024/8192, CCD box collider, blocks 0; envmore: physics and env at 4096, then more.
+#   1024/8192, CCD box collider, blocks 0; envmore: physics and env at 4096, then more; owed: the
+#   runs still owed (env's own part, CCD vs primitive in one call, expert with 3-8 blocks).
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 mode=${1:-profile}
@@ -20,6 +21,13 @@ if [ "$mode" = "profile" ] || [ "$mode" = "all" ]; then
   simb --profile
   simb --constraints-per-world 320 --contacts-per-world 96
   simb --cone pyramidal --iterations 10
+fi
+if [ "$mode" = "owed" ]; then  # what the 2026-12-14 sessions left: env's own part, A/B, 3-8 blocks
+  envb --num-envs 4096 --steps 10 --repeats 3
+  simb --box-collider ccd; simb --box-collider primitive
+  for n in 8 3 5 6 7; do demo --task mixed --objects $n; done
+  simb --cone pyramidal --iterations 10; simb --objects 0
+  envb --num-envs 1024,8192 --steps 10 --repeats 3
 fi
 if [ "$mode" = "envmore" ]; then simb; envb --num-envs 4096 --steps 10 --repeats 3 --profile; fi
 if [ "$mode" = "more" ] || [ "$mode" = "envmore" ] || [ "$mode" = "all" ]; then
