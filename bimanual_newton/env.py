@@ -117,6 +117,7 @@ class BimanualEnv:
         self.truncated = zeros(n, wp.bool)
         self.done = zeros(n, wp.int32)
         self.episode_length = zeros(n, wp.int32)
+        self.end_reason = zeros(n, wp.int32)
         self._no_worlds = zeros(n, wp.int32)
         self._all_worlds = wp.ones(n, dtype=wp.int32, device=dev)
         self.obs_buf = _ObservationBuffers(n, k, dev)
@@ -140,6 +141,7 @@ class BimanualEnv:
             "final_observation": self._final_obs,
             "curriculum": wp.to_torch(self.curriculum),
             "table_gap": wp.to_torch(self.sim.table_gap),  # of the episode now running
+            "end_reason": wp.to_torch(self.end_reason),  # kernels.task.END_REASONS[code]; 0 while running
         }
         # On CUDA the env works on a stream of its own: CUDA cannot capture a graph on torch's
         # legacy default stream. Device-side waits order it with the caller's stream (no host sync).
@@ -235,7 +237,8 @@ class BimanualEnv:
             self.ik.tcp_pose, t.success_distance, t.steps_per_object, t.steps_after_success, t.idle_steps,
             t.idle_motion, top - t.fall_height, top + PAD_HALF_HEIGHT + t.table_contact_height,
             self.episode_step, self.success_steps, self.idle_count, self.last_object_pos,
-        ], outputs=[self.reward, self.success, self.terminated, self.truncated, self.done, self.episode_length])
+        ], outputs=[self.reward, self.success, self.terminated, self.truncated, self.done, self.episode_length,
+                    self.end_reason])
 
     def _compute_observations(self, buf: _ObservationBuffers):
         sim, idx = self.sim, self.sim.scene.indices

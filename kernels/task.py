@@ -5,6 +5,16 @@ from __future__ import annotations
 import warp as wp
 
 
+END_NONE = wp.constant(0)
+END_SUCCESS = wp.constant(1)
+END_TIME_LIMIT = wp.constant(2)
+END_IDLE = wp.constant(3)
+END_FELL = wp.constant(4)
+END_TABLE_HIT = wp.constant(5)
+END_REASONS = ("running", "success", "time limit", "idle", "block fell", "pad hit table")
+"""Names of the ``end_reason`` codes (index = code)."""
+
+
 @wp.kernel
 def evaluate_task(
     joint_q: wp.array[wp.float32],
@@ -32,6 +42,7 @@ def evaluate_task(
     truncated: wp.array[wp.bool],  # (N,)
     done: wp.array[wp.int32],  # (N,) 1: reset this world now
     episode_length: wp.array[wp.int32],  # (N,) steps in the episode so far, including this one
+    end_reason: wp.array[wp.int32],  # (N,) END_* code of this step (END_NONE: the episode goes on)
 ):
     """One thread per world: r = -#(objects farther than d_eps from their goal) / m, and episode ends.
 
@@ -78,6 +89,18 @@ def evaluate_task(
     terminated[w] = term
     truncated[w] = trunc
     done[w] = wp.where(term or trunc, 1, 0)
+    reason = END_NONE
+    if term:
+        reason = END_SUCCESS
+    elif fell:
+        reason = END_FELL
+    elif hit:
+        reason = END_TABLE_HIT
+    elif idle_count[w] >= idle_steps:
+        reason = END_IDLE
+    elif trunc:
+        reason = END_TIME_LIMIT
+    end_reason[w] = reason
 
 
 @wp.kernel

@@ -9,6 +9,7 @@ import warp as wp
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.spaces import ACTION_DIM
+from kernels.task import END_NONE, END_TIME_LIMIT
 
 LONG_EPISODES = TaskConfig(steps_per_object=1000, idle_steps=1000)
 
@@ -120,6 +121,7 @@ def test_final_observation_is_the_state_each_world_ended_in(env):
     obs, _, terminated, truncated, info = env.step(torch.zeros(2, ACTION_DIM))
     assert truncated.tolist() == [True, False] and not terminated.any()
     assert info["episode_length"][0] == limit
+    assert info["end_reason"].tolist() == [END_TIME_LIMIT, END_NONE]
     final = info["final_observation"]
     for name, tensor in final.as_dict().items():
         assert torch.equal(tensor[1], getattr(obs, name)[1]), name

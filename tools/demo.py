@@ -8,7 +8,7 @@ other table) or ``mixed`` (opposite-goal probability ``CurriculumConfig.opposite
 Runs ``--episodes`` episodes (default: one per world; each world contributes its first
 episodes) and prints one line per episode (world, success, control steps, blocks, handovers
 in the episode, handovers the expert completed, goals too high to be met by a block set on the
-table), then the success rate, the mean length of the successes and the solver's health
+table, why it ended), then the success rate, the failures by end reason, the mean length of the successes and the solver's health
 (capacity overflows, worlds that hit an iteration limit, peak constraint rows and contacts).
 ``--export-usd PATH`` records the rollout of ``--usd-worlds`` with ``tools.export_usd.UsdRecorder``
 (one frame per control step) and writes it when done.
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections import Counter
 import time
 from dataclasses import dataclass
 
@@ -33,6 +34,7 @@ import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, make_env
 from bimanual_newton.expert import ExpertConfig, ScriptedExpert
+from kernels.task import END_REASONS
 
 OPPOSITE = {"local": 0.0, "handover": 1.0, "mixed": CurriculumConfig().opposite_initial}
 """Opposite-goal probability of each ``--task``."""
@@ -48,6 +50,8 @@ class Episode:
     """Blocks whose goal is on the other table."""
     expert_handovers: int
     """Handovers the expert completed."""
+    end: str
+    """Why it ended (``kernels.task.END_REASONS``)."""
     high_goals: int
     """Goals higher above the resting height than d_eps: only a hand holding the block there reaches
     them (at most one per table, see ``TaskConfig.air_goal_prob``)."""
@@ -99,11 +103,12 @@ def run_episodes(env, expert: ScriptedExpert, episodes: int, recorder=None) -> l
         done = (terminated | truncated).cpu()
         if bool(done.any()):
             length = info["episode_length"].cpu()
+            end = info["end_reason"].cpu()
             moved = expert.handovers_done.cpu()
             for w in torch.nonzero(done).flatten().tolist():
                 if finished[w] < per_world:
                     results[w].append(Episode(w, bool(terminated[w]), int(length[w]), int(objects[w]),
-                                              int(handovers[w]), int(moved[w]), int(high[w])))
+                                              int(handovers[w]), int(moved[w]), END_REASONS[int(end[w])], int(high[w])))
                 finished[w] += 1
             high = torch.where(done, high_goals(env, obs), high)  # the episodes that just started
         expert.reset(terminated | truncated)
@@ -141,7 +146,8 @@ def main(argv: list[str] | None = None):
     if not args.quiet:
         for e in episodes:
             print(f"world {e.world:4d}  success {int(e.success)}  steps {e.length:4d}  objects {e.objects}  "
-                  f"handovers {e.handovers}  expert handovers {e.expert_handovers}  high goals {e.high_goals}")
+                  f"handovers {e.handovers}  expert handovers {e.expert_handovers}  high goals {e.high_goals}  "
+                  f"end: {e.end}")
     wins = [e for e in episodes if e.success]
     mean_len = sum(e.length for e in wins) / max(len(wins), 1)
     steps = len(recorder.frames) - 1 if recorder is not None else None
@@ -149,6 +155,9 @@ def main(argv: list[str] | None = None):
           f"= {len(wins) / len(episodes):.2f}, "
           f"mean steps of successes {mean_len:.1f}; "
           f"build {t1 - t0:.1f} s, rollout {t2 - t1:.1f} s" + (f" ({steps} control steps)" if steps else ""))
+    failures = Counter(e.end for e in episodes if not e.success)
+    if failures:
+        print("failures by end reason: " + ", ".join(f"{reason} {count}" for reason, count in failures.most_common()))
     h = env.sim.read_health()
     print(f"solver: capacity overflow in {len(h.overflow)} worlds, iteration limit hit in {h.unconverged_worlds} "
           f"worlds, peak {h.peak_rows}/{env.config.sim.constraints_per_world} constraint rows in a world, peak "
