@@ -118,6 +118,11 @@ class BimanualEnv:
         self.done = zeros(n, wp.int32)
         self.episode_length = zeros(n, wp.int32)
         self.end_reason = zeros(n, wp.int32)
+        self.episode_counts = wp.ones(n, dtype=wp.int32, device=dev)
+        """(N,) 1: the running episode counts for the success statistics and curricula; 0 once its step
+        counter was set from outside (e.g. rsl-rl's ``init_at_random_ep_len``: a cut-short episode is no
+        evidence of the policy's skill)."""
+        self._count_finished = zeros(n, wp.int32)
         self._no_worlds = zeros(n, wp.int32)
         self._all_worlds = wp.ones(n, dtype=wp.int32, device=dev)
         self.obs_buf = _ObservationBuffers(n, k, dev)
@@ -236,9 +241,9 @@ class BimanualEnv:
             sim.state_0.joint_q, idx.object_q_start, sim.object_active, self.goals, self.num_objects,
             self.ik.tcp_pose, t.success_distance, t.steps_per_object, t.steps_after_success, t.idle_steps,
             t.idle_motion, top - t.fall_height, top + PAD_HALF_HEIGHT + t.table_contact_height,
-            self.episode_step, self.success_steps, self.idle_count, self.last_object_pos,
+            self.episode_step, self.success_steps, self.idle_count, self.last_object_pos, self.episode_counts,
         ], outputs=[self.reward, self.success, self.terminated, self.truncated, self.done, self.episode_length,
-                    self.end_reason])
+                    self.end_reason, self._count_finished])
 
     def _compute_observations(self, buf: _ObservationBuffers):
         sim, idx = self.sim, self.sim.scene.indices
@@ -258,7 +263,7 @@ class BimanualEnv:
         if count_finished:
             for stats in (self.curriculum_stats, self.episode_stats):
                 curriculum_kernels.accumulate_episode_stats(
-                    count_mask=mask, success=self.success, num_objects=self.num_objects,
+                    count_mask=self._count_finished, success=self.success, num_objects=self.num_objects,
                     num_handovers=self.num_handovers, stats=stats)
             curriculum_kernels.advance_curriculum(
                 config=cfg.curriculum, stats=self.curriculum_stats, curriculum=self.curriculum)
@@ -275,7 +280,8 @@ class BimanualEnv:
         reset_kernels.clear_solver_warmstart(reset_mask=mask, solver=sim.solver)
         wp.launch(begin_episodes, dim=self.num_envs, device=sim.device,
                   inputs=[mask, sim.state_0.joint_q, idx.object_q_start],
-                  outputs=[self.episode_step, self.success_steps, self.idle_count, self.last_object_pos])
+                  outputs=[self.episode_step, self.success_steps, self.idle_count, self.last_object_pos,
+                           self.episode_counts])
         self.ik.forward()
         self._update_tcp_motion(mask, update_unmasked=False)
         self._compute_observations(self.obs_buf)

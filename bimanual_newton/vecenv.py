@@ -18,7 +18,8 @@ What rsl-rl gets, and how much is copied:
   stores it as uint8): zero-copy views, valid until the next ``step()``, which is as long as
   rsl-rl reads them.
 - ``episode_length_buf``: the env's per-world step counter (int32) itself; assigning to the
-  attribute (as ``learn(init_at_random_ep_len=True)`` does) writes into the env's counter.
+  attribute (as ``learn(init_at_random_ep_len=True)`` does) writes into the env's counter and
+  leaves the episodes it cuts short out of the curricula's success statistics (``env.episode_counts``).
 - ``extras["log"]``: a new dict of 0-d tensors every step (the runner keeps all of them until the
   end of the iteration and logs their mean); computed on the device, no host synchronisation.
 
@@ -57,6 +58,7 @@ class RslRlVecEnv(VecEnv):
         self.device = env.torch_device
         self.cfg = env.config
         self._episode_step = wp.to_torch(env.episode_step)
+        self._episode_counts = wp.to_torch(env.episode_counts)
         self._dones = wp.to_torch(env.done)
         self._success = env.info["success"]
         self._curriculum = env.info["curriculum"]
@@ -71,6 +73,10 @@ class RslRlVecEnv(VecEnv):
 
     @episode_length_buf.setter
     def episode_length_buf(self, value: torch.Tensor):
+        """Set the step counters (``init_at_random_ep_len``); worlds whose counter changes end that
+        episode early, so it is left out of the success statistics that drive the curricula."""
+        changed = self._episode_step != value.to(self._episode_step)
+        self._episode_counts.masked_fill_(changed, 0)
         self._episode_step.copy_(value)
 
     def get_observations(self) -> TensorDict:

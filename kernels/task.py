@@ -35,6 +35,7 @@ def evaluate_task(
     success_steps: wp.array[wp.int32],  # (N,) consecutive successful steps
     idle_count: wp.array[wp.int32],  # (N,)
     last_object_pos: wp.array2d[wp.vec3],  # (N, K)
+    episode_counts: wp.array[wp.int32],  # (N,) 1: the running episode counts for the statistics
     # outputs
     reward: wp.array[wp.float32],  # (N,)
     success: wp.array[wp.bool],  # (N,)
@@ -43,6 +44,7 @@ def evaluate_task(
     done: wp.array[wp.int32],  # (N,) 1: reset this world now
     episode_length: wp.array[wp.int32],  # (N,) steps in the episode so far, including this one
     end_reason: wp.array[wp.int32],  # (N,) END_* code of this step (END_NONE: the episode goes on)
+    count_finished: wp.array[wp.int32],  # (N,) 1: an episode that counts ended this step
 ):
     """One thread per world: r = -#(objects farther than d_eps from their goal) / m, and episode ends.
 
@@ -89,6 +91,7 @@ def evaluate_task(
     terminated[w] = term
     truncated[w] = trunc
     done[w] = wp.where(term or trunc, 1, 0)
+    count_finished[w] = wp.where((term or trunc) and episode_counts[w] != 0, 1, 0)
     reason = END_NONE
     if term:
         reason = END_SUCCESS
@@ -113,6 +116,7 @@ def begin_episodes(
     success_steps: wp.array[wp.int32],  # (N,)
     idle_count: wp.array[wp.int32],  # (N,)
     last_object_pos: wp.array2d[wp.vec3],  # (N, K)
+    episode_counts: wp.array[wp.int32],  # (N,) set to 1: a fresh episode counts
 ):
     """One thread per world: zero the episode counters of a freshly reset world."""
     w = wp.tid()
@@ -121,6 +125,7 @@ def begin_episodes(
     episode_step[w] = 0
     success_steps[w] = 0
     idle_count[w] = 0
+    episode_counts[w] = 1
     for k in range(object_q_start.shape[1]):
         q0 = object_q_start[w, k]
         last_object_pos[w, k] = wp.vec3(joint_q[q0 + 0], joint_q[q0 + 1], joint_q[q0 + 2])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from rsl_rl.env import VecEnv
@@ -90,10 +91,15 @@ def test_step_types_shapes_views(vec_env):
 
 def test_episode_length_buf_drives_the_time_limit(vec_env):
     """What learn(init_at_random_ep_len=True) does: assign the attribute; the env must see it."""
+    env = vec_env.env
+    stats_before = env.curriculum_stats.numpy().copy()
     vec_env.episode_length_buf = torch.full((NUM_ENVS,), EPISODE - 1, dtype=torch.int32)
-    assert vec_env.episode_length_buf.data_ptr() == vec_env.env.episode_step.ptr
-    assert (vec_env.env.episode_step.numpy() == EPISODE - 1).all()
+    assert vec_env.episode_length_buf.data_ptr() == env.episode_step.ptr
+    assert (env.episode_step.numpy() == EPISODE - 1).all()
+    assert (env.episode_counts.numpy() == 0).all()  # cut short: no evidence for the curricula
     _, _, dones, extras = vec_env.step(random_actions())
+    assert np.array_equal(env.curriculum_stats.numpy(), stats_before)
+    assert (env.episode_counts.numpy() == 1).all()  # the new episodes count again
     # Step EPISODE of every world: the time limit truncates both (reward -1 or 0, never success-terminated
     # from a fresh random layout), and both restart at step 0.
     assert dones.tolist() == [1] * NUM_ENVS
@@ -105,6 +111,12 @@ def test_episode_length_buf_drives_the_time_limit(vec_env):
     assert log["Task/success_rate"].item() == log["Task/episodes_succeeded"].item() / NUM_ENVS
     _, _, dones, _ = vec_env.step(random_actions())
     assert torch.equal(vec_env.episode_length_buf, 1 - dones)  # 1, or 0 where another limit ended it
+    finished = int(dones.sum())
+    for _ in range(EPISODE):  # full-length episodes end now and count
+        _, _, dones, _ = vec_env.step(random_actions())
+        finished += int(dones.sum())
+    assert finished >= NUM_ENVS
+    assert env.curriculum_stats.numpy()[..., 1].sum() == stats_before[..., 1].sum() + finished
 
 
 def test_reset_returns_a_tensordict(vec_env):
