@@ -21,16 +21,15 @@ within a tolerance or after a timeout, so the machine never deadlocks. Carried b
 by their own position (waypoint = tcp + target - block), which absorbs the grasp offset. A block
 with an air goal is held there when no other unfinished block needs its arm (else it is set down
 below its goal). An arm with nothing to do waits at a rest pose above its table. Waypoints move
-at most ``travel_step`` per step horizontally and ``outward_step`` away from the arm's base, since
-the env's IK sags the TCP by up to ~10 cm on fast outward moves (see ``ExpertConfig.outward_step``).
+at most ``travel_step`` per step horizontally and ``outward_step`` away from the arm's base: the
+env's IK once sagged the TCP by up to ~10 cm on fast outward moves; it now scales the joint step as
+a whole, and the caps stay because every number below was measured with them.
 
-Measured (CPU, 2 worlds per seed, gap 0.10 m unless named): 1 block local 30/30 episodes (mean 25
-control steps), handover 30/30 (47) and 12/12 at gaps 0.2 and 0.3 m; 2 blocks local, handover,
-mixed 12/12 each; 4 blocks mixed 6/6 (local first 141 steps, handover first 155), handover 4/4,
-local 3/4 (the failure had two air goals on one table); 8 blocks 2/6 (2/4 without that).
-Limits: blocks are only ordered, never parked aside, so a cycle of blocks lying on each other's
-goals (common with 8 blocks) is not resolved; two goals in the air on one table cannot both be
-held; a carried block can still knock another one off the table.
+Measured on the GPU (H100, 4096 episodes each, `benchmarks/RESULTS.md`): 1 block local 100 %
+(27 control steps mean), 1 block handover at gap 0.30 m 100 % (51), 2 blocks mixed 99 %, 4 blocks
+mixed 95 %; on the CPU 8 blocks mixed 4/4 (296 steps). Limits: blocks are only ordered, never parked
+aside, so a cycle of blocks lying on each other's goals is not resolved; a carried block can still
+knock another one off the table.
 
     expert = ScriptedExpert(env)
     obs = env.reset()
