@@ -5,7 +5,8 @@
 #   min: env step at 4096 only; profile (default): baseline physics, env step and kernel profiles
 #   at 4096, smaller buffers, pyramidal with its overflow bits; more: expert over 4096 episodes, env at
 #   1024/8192, CCD box collider, blocks 0; envmore: physics and env at 4096, then more; owed: the
-#   runs still owed (env's own part, CCD vs primitive in one call, expert with 3-8 blocks).
+#   runs still owed (env's own part, solver iteration caps under motion, CCD vs primitive in one
+#   call, expert with 3-8 blocks).
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 mode=${1:-profile}
@@ -24,6 +25,8 @@ if [ "$mode" = "profile" ] || [ "$mode" = "all" ]; then
 fi
 if [ "$mode" = "owed" ]; then  # what the 2026-12-14 sessions left: env's own part, A/B, 3-8 blocks
   envb --num-envs 4096 --steps 10 --repeats 3
+  for it in 10 6; do envb --num-envs 4096 --steps 10 --repeats 3 --iterations $it; done
+  envb --num-envs 4096 --steps 10 --repeats 3 --iterations 10 --ls-iterations 10
   simb --box-collider ccd; simb --box-collider primitive
   for n in 8 3 5 6 7; do demo --task mixed --objects $n; done
   simb --cone pyramidal --iterations 10; simb --objects 0

@@ -30,6 +30,10 @@ class SimConfig:
     """Substeps per control step (0.1 s = the paper's 10 Hz policy with the defaults)."""
     solver_iterations: int = 20
     ls_iterations: int = 20
+    tolerance: float = 1e-8
+    """Solver stops when the relative cost improvement or gradient falls below this (MuJoCo's default)."""
+    ls_tolerance: float = 0.01
+    """Line-search stopping tolerance (MuJoCo's default)."""
     cone: str = "elliptic"
     """Friction cone, "elliptic" (grasp-stable) or "pyramidal" (cheaper)."""
     impratio: float = 10.0
@@ -59,6 +63,9 @@ class SimConfig:
         for name in ("solver_iterations", "ls_iterations", "contacts_per_world", "constraints_per_world"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SimConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("tolerance", "ls_tolerance"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ValueError(f"SimConfig.{name} must be in (0, 1), got {getattr(self, name)}")
         if self.impratio < 1.0:
             raise ValueError(f"SimConfig.impratio must be >= 1, got {self.impratio}")
 
@@ -116,6 +123,8 @@ class Simulation:
             cone=config.cone,
             impratio=config.impratio,
             iterations=config.solver_iterations,
+            tolerance=config.tolerance,
+            ls_tolerance=config.ls_tolerance,
             ls_iterations=config.ls_iterations,
             nconmax=config.contacts_per_world,
             njmax=config.constraints_per_world,

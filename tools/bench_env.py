@@ -34,7 +34,7 @@ import warp as wp
 
 from bimanual_newton import BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
 from scenes.scene import SceneConfig
-from tools.bench_sim import add_timing_args, health_fields, health_line, kernel_profile, time_steps, world_counts
+from tools.bench_sim import add_sim_args, add_timing_args, health_fields, health_line, kernel_profile, sim_config, time_steps, world_counts
 
 ACTION_POOL = 16
 """Distinct random action batches cycled through while timing."""
@@ -99,7 +99,7 @@ def print_profile(label: str, rows: list[tuple[str, float, int]], top: int = 15)
 
 def bench(num_worlds: int, args) -> dict:
     cfg = EnvConfig(curriculum=CurriculumConfig(mode="fixed", objects_initial=args.objects, objects_final=args.objects),
-                    seed=args.seed)
+                    sim=sim_config(args), seed=args.seed)
     t0 = time.perf_counter()
     env = make_env(num_worlds, device=args.device, config=cfg)
     build_s = time.perf_counter() - t0
@@ -174,6 +174,7 @@ def bench(num_worlds: int, args) -> dict:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_timing_args(p)
+    add_sim_args(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--profile", action="store_true", help="also print per-kernel GPU time (CUDA only)")
     p.add_argument("--out", default=None, help="append JSON lines here")

@@ -131,6 +131,35 @@ def add_timing_args(p: argparse.ArgumentParser):
     p.add_argument("--warmup", type=int, default=3)
 
 
+SIM_OPTIONS = {  # --option: (SimConfig field, type)
+    "--cone": ("cone", str),
+    "--box-collider": ("box_collider", str),
+    "--iterations": ("solver_iterations", int),
+    "--ls-iterations": ("ls_iterations", int),
+    "--tolerance": ("tolerance", float),
+    "--constraints-per-world": ("constraints_per_world", int),
+    "--contacts-per-world": ("contacts_per_world", int),
+    "--substeps": ("substeps", int),
+    "--dt": ("dt", float),
+}
+
+
+def add_sim_args(p: argparse.ArgumentParser):
+    """Physics settings (``SimConfig`` fields) that every benchmark can override."""
+    defaults = SimConfig()
+    for option, (name, kind) in SIM_OPTIONS.items():
+        p.add_argument(option, type=kind, default=getattr(defaults, name), help=f"SimConfig.{name}")
+
+
+def sim_config(args: argparse.Namespace) -> SimConfig:
+    """The ``SimConfig`` of the parsed :func:`add_sim_args` options (validated by SimConfig)."""
+    values = {name: getattr(args, option[2:].replace("-", "_")) for option, (name, _) in SIM_OPTIONS.items()}
+    try:
+        return replace(SimConfig(), **values)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+
+
 def world_counts(text: str) -> list[int]:
     """``--num-envs`` "1024,4096" -> [1024, 4096]; every entry >= 1."""
     try:
@@ -145,22 +174,13 @@ def world_counts(text: str) -> list[int]:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_timing_args(p)
-    p.add_argument("--cone", default=SimConfig.cone)
-    p.add_argument("--box-collider", default=SimConfig.box_collider, choices=("primitive", "ccd"))
-    p.add_argument("--iterations", type=int, default=SimConfig.solver_iterations)
-    p.add_argument("--ls-iterations", type=int, default=SimConfig.ls_iterations)
-    p.add_argument("--constraints-per-world", type=int, default=SimConfig.constraints_per_world)
-    p.add_argument("--contacts-per-world", type=int, default=SimConfig.contacts_per_world)
-    p.add_argument("--substeps", type=int, default=SimConfig.substeps)
-    p.add_argument("--dt", type=float, default=SimConfig.dt)
+    add_sim_args(p)
     p.add_argument("--link-collisions", action="store_true", help="collide arm links too (slower)")
     p.add_argument("--profile", action="store_true", help="also print per-kernel GPU time (CUDA only)")
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args(argv)
     args.device = resolve_device(args.device)
-    sim_cfg = replace(SimConfig(), cone=args.cone, box_collider=args.box_collider, constraints_per_world=args.constraints_per_world,
-                      contacts_per_world=args.contacts_per_world, solver_iterations=args.iterations, ls_iterations=args.ls_iterations,
-                      substeps=args.substeps, dt=args.dt)
+    sim_cfg = sim_config(args)
     scene_cfg = SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions))
     sizes = world_counts(args.num_envs)
     rows = []

@@ -34,7 +34,9 @@ import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, make_env
 from bimanual_newton.expert import ExpertConfig, ScriptedExpert
+from bimanual_newton.sim import SimConfig
 from kernels.task import END_REASONS
+from tools.bench_sim import add_sim_args, sim_config
 
 OPPOSITE = {"local": 0.0, "handover": 1.0, "mixed": CurriculumConfig().opposite_initial}
 """Opposite-goal probability of each ``--task``."""
@@ -64,7 +66,7 @@ def high_goals(env, obs) -> torch.Tensor:
     return high.sum(-1).cpu()
 
 
-def task_config(task: str, objects: int, gap: float, seed: int = 0) -> EnvConfig:
+def task_config(task: str, objects: int, gap: float, seed: int = 0, sim: SimConfig | None = None) -> EnvConfig:
     """EnvConfig of a fixed curriculum: ``objects`` blocks, ``task``'s opposite-goal probability, ``gap``."""
     if task not in OPPOSITE:
         raise ValueError(f"task must be one of {sorted(OPPOSITE)}, got {task!r}")
@@ -75,7 +77,7 @@ def task_config(task: str, objects: int, gap: float, seed: int = 0) -> EnvConfig
         opposite_initial=p, opposite_final=max(p, base.opposite_final),
         gap_initial=gap, gap_final=max(gap, base.gap_final),
     )
-    return EnvConfig(curriculum=curriculum, seed=seed)
+    return EnvConfig(curriculum=curriculum, sim=sim or SimConfig(), seed=seed)
 
 
 def run_episodes(env, expert: ScriptedExpert, episodes: int, recorder=None) -> list[Episode]:
@@ -129,10 +131,11 @@ def main(argv: list[str] | None = None):
     parser.add_argument("--export-usd", default=None, metavar="PATH", help="write the rollout to this USD file")
     parser.add_argument("--usd-worlds", default="0", help="comma-separated worlds to record, or 'all'")
     parser.add_argument("--quiet", action="store_true", help="no line per episode")
+    add_sim_args(parser)
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
-    env = make_env(args.num_envs, args.device, task_config(args.task, args.objects, args.gap, args.seed))
+    env = make_env(args.num_envs, args.device, task_config(args.task, args.objects, args.gap, args.seed, sim_config(args)))
     expert = ScriptedExpert(env, ExpertConfig(handover_first=args.handover_first))
     recorder = None
     if args.export_usd:
