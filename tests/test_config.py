@@ -36,3 +36,17 @@ def test_unknown_keys_are_named():
 def test_bad_values_name_themselves(make, message):
     with pytest.raises(ValueError, match=message):
         make()
+
+
+def test_benchmark_options_fill_sim_config():
+    import argparse
+
+    from tools.bench_sim import add_sim_args, sim_config
+
+    p = argparse.ArgumentParser()
+    add_sim_args(p)
+    cfg = sim_config(p.parse_args(["--iterations", "6", "--box-collider", "ccd", "--tolerance", "1e-6"]))
+    assert (cfg.solver_iterations, cfg.box_collider, cfg.tolerance) == (6, "ccd", 1e-6)
+    assert cfg.substeps == SimConfig().substeps
+    with pytest.raises(SystemExit, match="substeps must be even.*got 3"):
+        sim_config(p.parse_args(["--substeps", "3"]))
