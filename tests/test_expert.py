@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from bimanual_newton import make_env
-from bimanual_newton.expert import ScriptedExpert, _long_axis
+from bimanual_newton.env import Observation
+from bimanual_newton.expert import Phase, ScriptedExpert, _long_axis
 from tools.demo import run_episodes, task_config
 
 NUM_WORLDS = 2
@@ -65,3 +66,25 @@ def test_expert_solves_one_block_local(local_env):
 
 def test_expert_solves_one_block_handover(handover_env):
     _check_solved(handover_env, handovers=1)
+
+
+@pytest.mark.parametrize("covered, first", [(True, 1), (False, 0)])
+def test_a_covered_goal_waits_for_the_block_on_it(local_env, covered, first):
+    """Block 0 (local) would go first, but its goal lies under block 1 (bound for the other table):
+    block 1 must move first, or setting block 0 down would push it. With the goal free, local first."""
+    env = local_env
+    obs = Observation(**{name: t.clone() for name, t in env.reset().as_dict().items()})
+    rest_z = 0.5 * env.config.scene.object_size[1]
+    obs.object_mask.zero_()
+    obs.object_mask[:, :2] = 1.0
+    obs.objects.zero_()
+    obs.objects[:, :2, 6] = 1.0  # identity quaternion (x y z w): long side along x
+    obs.objects[:, 0, :3] = torch.tensor([-0.55, -0.15, rest_z])
+    obs.objects[:, 1, :3] = torch.tensor([-0.30, 0.10 if covered else -0.25, rest_z])
+    obs.desired_goal.zero_()
+    obs.desired_goal[:, 0] = torch.tensor([-0.30, 0.10, rest_z])
+    obs.desired_goal[:, 1] = torch.tensor([0.40, 0.0, rest_z])
+    expert = ScriptedExpert(env)
+    expert.act(obs)
+    assert expert.obj.tolist() == [first] * NUM_WORLDS
+    assert expert.phase.tolist() == [int(Phase.PICK_ABOVE)] * NUM_WORLDS
