@@ -7,8 +7,8 @@ synchronisation), on the env's torch device. It reads only the env's observation
 
 Per world, one block at a time (:meth:`ScriptedExpert._select`): the next unfinished block (farther
 than ``TaskConfig.success_distance`` from its goal) by a priority order (local or handover blocks
-first, air goals last; blocks whose goal is covered by another unfinished block after all others
-on the ground; blocks already tried ``max_attempts`` times last). Its owner is the arm of the table it lies on (x < 0:
+first, then air goals; blocks whose goal is covered by another unfinished block after all
+uncovered ones; blocks already tried ``max_attempts`` times last). Its owner is the arm of the table it lies on (x < 0:
 arm 0). Local goal: the owner picks the block at its centre and places it. Goal on the other
 table: the owner picks the block near the end on its own side, carries it so that the block's
 centre is above the middle of the gap and its far end sticks out over the other table; the
@@ -327,13 +327,13 @@ class ScriptedExpert:
         self.held = torch.where(release, NO_OBJECT, self.held)
         handover = v.table != v.goal_table
         rank = torch.where(handover, 0.0 if c.handover_first else 1.0, 1.0 if c.handover_first else 0.0)
-        rank = torch.where(v.air, 2.0 + v.goal[..., 2], rank)  # air goals last, lowest first
+        rank = torch.where(v.air, 2.0 + v.goal[..., 2], rank)  # air goals after the ground goals, lowest first
         # A goal covered by another unfinished block (footprint overlap, long sides along x) waits.
         d = v.goal[:, :, None, :2] - v.pos[:, None, :, :2]  # (N, K goal, K block, 2)
         covers = (d[..., 0].abs() < 0.2) & (d[..., 1].abs() < 0.06) & v.unfinished[:, None, :]
         covers &= ~torch.eye(self.max_objects, dtype=torch.bool, device=self.device)
-        # Behind every uncovered block on the ground (placing onto a block pushes it, possibly out of reach).
-        rank = rank + 1.5 * covers.any(-1).float() + 10.0 * (self.attempts >= c.max_attempts).float()
+        # Behind every uncovered block, air goals included (placing onto a block pushes it, possibly out of reach).
+        rank = rank + 3.0 * covers.any(-1).float() + 10.0 * (self.attempts >= c.max_attempts).float()
         rank = torch.where(available, rank, float("inf"))
         best = rank.argmin(-1)
         start = idle & available.any(-1)
