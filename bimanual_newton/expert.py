@@ -135,7 +135,8 @@ class ExpertConfig:
     max_attempts: int = 3
     """After this many picks a block goes to the back of the queue."""
     handover_first: bool = False
-    """Priority order: handover blocks before local ones (else local first); air goals after both, covered goals after those."""
+    """Priority order: handover blocks before local ones (else local first); air goals after both,
+    covered goals after those."""
     move_timeout: int = 25
     """Control steps before a travel phase gives up and moves on."""
     fine_timeout: int = 12

@@ -9,8 +9,9 @@ own CUDA graph), both timed by ``tools.bench_sim.time_steps``. Reports the media
 of both, the ratio env / physics, the time of one ``env.reset()``, and the env's own part: the
 step without its substeps (``EnvOwnStepper``, its own graph), timed last, as a share of the env step
 (target: under 10 %). The wall ratio also counts harder physics: the env's random targets keep the
-arms moving, while the bare physics replays hold the last targets and need fewer solver iterations. ``--profile`` (CUDA) adds per-kernel GPU time of one env step and of
-the physics alone, as plain launches. Results are appended as JSON lines to ``--out`` when given.
+arms moving, while the bare physics replays hold the last targets and need fewer solver iterations.
+``--profile`` (CUDA) adds per-kernel GPU time of one env step and of the physics alone, as plain
+launches. Results are appended as JSON lines to ``--out`` when given.
 
 Success: a table row per N, no NaN, no capacity overflow, the env's own part under 10 % on CUDA.
 
