@@ -27,6 +27,7 @@ if [ "$mode" = "owed" ]; then  # what the 2026-12-14 sessions left: env's own pa
   envb --num-envs 4096 --steps 10 --repeats 3
   for it in 10 6; do envb --num-envs 4096 --steps 10 --repeats 3 --iterations $it; done
   envb --num-envs 4096 --steps 10 --repeats 3 --iterations 10 --ls-iterations 10
+  envb --num-envs 4096 --steps 10 --repeats 3 --cone pyramidal --iterations 10
   simb --box-collider ccd; simb --box-collider primitive
   for n in 8 3 5 6 7; do demo --task mixed --objects $n; done
   simb --cone pyramidal --iterations 10; simb --objects 0
