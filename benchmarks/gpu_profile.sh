@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Full env step vs bare physics (issue 3) and where the physics time goes at 4096 worlds (issue 2
 # target: 2M world-substeps/s). After `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_profile.sh [min|profile|more|envmore|owed|all]
+# Usage: bash benchmarks/gpu_profile.sh [min|profile|more|envmore|owed|owed2|all]
 #   min: env step at 4096 only; profile (default): baseline physics, env step and kernel profiles
 #   at 4096, smaller buffers, pyramidal with its overflow bits; more: expert over 4096 episodes, env at
 #   1024/8192, CCD box collider, blocks 0; envmore: physics and env at 4096, then more; owed: the
 #   runs still owed (env's own part, solver iteration caps under motion, CCD vs primitive in one
-#   call, expert with 3-8 blocks).
+#   call; owed2: expert with 3-8 blocks, 0 blocks, env at 1024/8192).
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 mode=${1:-profile}
@@ -28,10 +28,11 @@ if [ "$mode" = "owed" ]; then  # what the 2026-12-14 sessions left: env's own pa
   for it in 10 6; do envb --num-envs 4096 --steps 10 --repeats 3 --iterations $it; done
   envb --num-envs 4096 --steps 10 --repeats 3 --iterations 10 --ls-iterations 10
   envb --num-envs 4096 --steps 10 --repeats 3 --cone pyramidal --iterations 10
-  simb --box-collider ccd; simb --box-collider primitive
-  for n in 8 3 5 6 7; do demo --task mixed --objects $n; done
-  simb --cone pyramidal --iterations 10; simb --objects 0
-  envb --num-envs 1024,8192 --steps 10 --repeats 3
+  simb --box-collider ccd; simb --box-collider primitive; simb --cone pyramidal --iterations 10
+fi
+if [ "$mode" = "owed2" ]; then  # second call (one call is at most 10 min)
+  for n in 8 3 5 6 7 4; do demo --task mixed --objects $n; done
+  simb --objects 0; envb --num-envs 1024,8192 --steps 10 --repeats 3
 fi
 if [ "$mode" = "envmore" ]; then simb; envb --num-envs 4096 --steps 10 --repeats 3 --profile; fi
 if [ "$mode" = "more" ] || [ "$mode" = "envmore" ] || [ "$mode" = "all" ]; then
