@@ -6,7 +6,7 @@
 #   at 4096, smaller buffers, pyramidal with its overflow bits; more: expert over 4096 episodes, env at
 #   1024/8192, CCD box collider, blocks 0; envmore: physics and env at 4096, then more; owed: the
 #   runs still owed (env's own part, solver iteration caps under motion, CCD vs primitive in one
-#   call; owed2: expert with 3-8 blocks, 0 blocks, env at 1024/8192).
+#   call); owed2: expert with 3-8 blocks, 0 blocks, env at 1024/8192.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 mode=${1:-profile}
