@@ -11,7 +11,8 @@ END_TIME_LIMIT = wp.constant(2)
 END_IDLE = wp.constant(3)
 END_FELL = wp.constant(4)
 END_TABLE_HIT = wp.constant(5)
-END_REASONS = ("running", "success", "time limit", "idle", "block fell", "pad hit table")
+END_NONFINITE = wp.constant(6)
+END_REASONS = ("running", "success", "time limit", "idle", "block fell", "pad hit table", "non-finite state")
 """Names of the ``end_reason`` codes (index = code)."""
 
 
@@ -50,26 +51,38 @@ def evaluate_task(
 
     Only success terminates (the goal state is absorbing, reward 0 from there on). Time limit,
     idling, a fallen object and a pad on the table truncate: their value is not zero, so the
-    learner bootstraps through them and gains nothing by ending an episode on purpose.
+    learner bootstraps through them and gains nothing by ending an episode on purpose. A world
+    whose blocks or hands went non-finite truncates too (reward -1, ``END_NONFINITE``); its final
+    observation is not finite, so a learner must drop that transition.
     """
     w = wp.tid()
     num_slots = object_q_start.shape[1]
     far = int(0)
     moved = float(0.0)
     fell = bool(False)
+    finite = bool(True)
     for k in range(num_slots):
         if object_active[w, k] != 0:
             q0 = object_q_start[w, k]
             p = wp.vec3(joint_q[q0 + 0], joint_q[q0 + 1], joint_q[q0 + 2])
+            for c in range(7):
+                finite = finite and wp.isfinite(joint_q[q0 + c])
             if wp.length(p - goals[w, k]) > success_distance:
                 far += 1
             moved = wp.max(moved, wp.length(p - last_object_pos[w, k]))
             last_object_pos[w, k] = p
             if p[2] < fall_z:
                 fell = True
+    hit = bool(False)
+    for arm in range(2):
+        tcp = wp.transform_get_translation(tcp_pose[w, arm])
+        finite = finite and wp.isfinite(tcp[0]) and wp.isfinite(tcp[1]) and wp.isfinite(tcp[2])
+        if tcp[2] < table_hit_z:
+            hit = True
+    # A world whose state went non-finite (solver blow-up) ends now and restarts; the others go on.
     m = wp.max(num_objects[w], 1)
-    reward[w] = -float(far) / float(m)
-    ok = far == 0
+    reward[w] = wp.where(finite, -float(far) / float(m), -1.0)
+    ok = far == 0 and finite
     success[w] = ok
     step = episode_step[w] + 1
     episode_step[w] = step
@@ -82,18 +95,16 @@ def evaluate_task(
         idle_count[w] = idle_count[w] + 1
     else:
         idle_count[w] = 0
-    hit = bool(False)
-    for arm in range(2):
-        if wp.transform_get_translation(tcp_pose[w, arm])[2] < table_hit_z:
-            hit = True
     term = ok and success_steps[w] > steps_after_success
-    trunc = (not term) and (step >= steps_per_object * m or idle_count[w] >= idle_steps or fell or hit)
+    trunc = (not term) and (step >= steps_per_object * m or idle_count[w] >= idle_steps or fell or hit or not finite)
     terminated[w] = term
     truncated[w] = trunc
     done[w] = wp.where(term or trunc, 1, 0)
-    count_finished[w] = wp.where((term or trunc) and episode_counts[w] != 0, 1, 0)
+    count_finished[w] = wp.where((term or trunc) and episode_counts[w] != 0 and finite, 1, 0)
     reason = END_NONE
-    if term:
+    if not finite:
+        reason = END_NONFINITE
+    elif term:
         reason = END_SUCCESS
     elif fell:
         reason = END_FELL

@@ -9,7 +9,7 @@ import warp as wp
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.spaces import ACTION_DIM
-from kernels.task import END_NONE, END_TIME_LIMIT
+from kernels.task import END_NONE, END_NONFINITE, END_TIME_LIMIT
 
 LONG_EPISODES = TaskConfig(steps_per_object=1000, idle_steps=1000)
 
@@ -139,3 +139,27 @@ def test_final_observation_is_the_state_each_world_ended_in(env):
     assert np.allclose(obs.desired_goal[0].numpy()[active], new_goals[active], atol=1e-6)
     assert not np.allclose(obs.desired_goal[0].numpy(), final.desired_goal[0].numpy())
     assert info["table_gap"].data_ptr() == env.sim.table_gap.ptr
+
+
+def test_a_world_gone_non_finite_restarts_alone(env):
+    """NaN in one block of world 0 (a solver blow-up): world 0 ends with END_NONFINITE and restarts
+    from a finite state, uncounted by the curricula; world 1 goes on; nothing non-finite leaks."""
+    env.reset()
+    env.step(torch.zeros(2, ACTION_DIM))
+    idx = env.sim.scene.indices
+    q, qd = env.sim.state_0.joint_q.numpy(), env.sim.state_0.joint_qd.numpy()
+    q[idx.object_q_start.numpy()[0, 0]] = np.nan
+    qd[idx.object_dof_start.numpy()[0, 0]] = np.inf
+    env.sim.state_0.joint_q.assign(q)
+    env.sim.state_0.joint_qd.assign(qd)
+    steps_before = env.episode_step.numpy().copy()
+    stats_before = env.curriculum_stats.numpy().copy()
+    obs, reward, terminated, truncated, info = env.step(torch.zeros(2, ACTION_DIM))
+    assert info["end_reason"].tolist() == [END_NONFINITE, END_NONE]
+    assert truncated.tolist() == [True, False] and not terminated.any() and reward[0] == -1.0
+    assert env.episode_step.numpy().tolist() == [0, steps_before[1] + 1]
+    assert np.array_equal(env.curriculum_stats.numpy(), stats_before)
+    for _ in range(3):
+        obs, _, _, truncated, info = env.step(torch.rand(2, ACTION_DIM) * 2 - 1)
+        assert torch.isfinite(obs.policy).all() and not truncated.any()
+    assert np.isfinite(env.sim.state_0.joint_q.numpy()).all() and np.isfinite(env.sim.state_0.body_q.numpy()).all()
