@@ -193,8 +193,8 @@ def main(argv=None):
         r = bench(n, args)
         rows.append(r)
         print(f"[bench_env]   env {r['env_control_steps_per_s']:,.0f} control steps/s, physics "
-              f"{r['physics_control_steps_per_s']:,.0f}; env/physics {r['ratio']:.3f} (overhead "
-              f"{r['overhead_pct']:.1f} %), reset {r['reset_ms']:.1f} ms (spread {r['env_spread']:.1%} / "
+              f"{r['physics_control_steps_per_s']:,.0f}; env/physics {r['ratio']:.3f} (wall "
+              f"overhead {r['overhead_pct']:.1f} %), reset {r['reset_ms']:.1f} ms (spread {r['env_spread']:.1%} / "
               f"{r['physics_spread']:.1%}, nan={r['nan']})", flush=True)
         print(f"[bench_env]   the env's own part (step without the substeps): {r['env_own_step_ms']:.3f} ms = "
               f"{r['env_own_pct_of_env_step']:.1f} % of the env step", flush=True)

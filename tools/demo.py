@@ -8,8 +8,9 @@ other table) or ``mixed`` (opposite-goal probability ``CurriculumConfig.opposite
 Runs ``--episodes`` episodes (default: one per world; each world contributes its first
 episodes) and prints one line per episode (world, success, control steps, blocks, handovers
 in the episode, handovers the expert completed, goals too high to be met by a block set on the
-table, why it ended), then the success rate, the failures by end reason, the mean length of the successes and the solver's health
-(capacity overflows, worlds that hit an iteration limit, peak constraint rows and contacts).
+table, why it ended), then the success rate, the failures by end reason, the mean length of the
+successes and the solver's health (capacity overflows, worlds that hit an iteration limit, peak
+constraint rows and contacts).
 ``--export-usd PATH`` records the rollout of ``--usd-worlds`` with ``tools.export_usd.UsdRecorder``
 (one frame per control step) and writes it when done.
 
@@ -26,8 +27,8 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections import Counter
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import torch
