@@ -16,14 +16,14 @@ waiting above, grips that far end, the giver opens and backs off, and the receiv
 The hand cannot turn, so grip points lie on the block's long axis (from its quaternion) and the
 fingers close across it. Each arm is driven by a proportional controller,
 ``action = clip((waypoint - tcp) / max_step)``, corrected for the env's low-pass filter on TCP
-targets so that the filtered target lands on the waypoint; a phase ends when its waypoint is
-reached within a tolerance or after a timeout, so the machine never deadlocks. Carried blocks are steered by their own position
-(waypoint = tcp + target - block), which absorbs the grasp offset. A block with an air goal is held
-there when no other unfinished block needs its arm (else it is set down below its goal). An arm with
-nothing to do waits at a rest pose above its table. Waypoints move at most ``travel_step`` per step
-horizontally and ``outward_step`` away from the arm's base: the env's IK once sagged the TCP by up
-to ~10 cm on fast outward moves; it now scales the joint step as a whole, and the caps stay because
-every number below was measured with them.
+targets so that the filtered target lands on the waypoint; a phase ends when its waypoint is reached
+within a tolerance or after a timeout, so the machine never deadlocks. Carried blocks are steered by
+their own position (waypoint = tcp + target - block), which absorbs the grasp offset. A block with
+an air goal is held there when no other unfinished block needs its arm (else it is set down below
+its goal). An arm with nothing to do waits at a rest pose above its table. Waypoints move at most
+``travel_step`` per step horizontally and ``outward_step`` away from the arm's base: the env's IK
+once sagged the TCP by up to ~10 cm on fast outward moves; it now scales the joint step as a whole,
+and the caps stay because every number below was measured with them.
 
 Measured on the GPU (H100, 4096 episodes each, `benchmarks/RESULTS.md`): 1 block local 100 %
 (27 control steps mean), 1 block handover at gap 0.30 m 100 % (51), 2 blocks mixed 99 %, 4 blocks

@@ -23,7 +23,6 @@ Success: a table row per N, no NaN, no capacity overflow, the env's own part und
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from dataclasses import asdict
@@ -35,7 +34,10 @@ import warp as wp
 
 from bimanual_newton import BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
 from scenes.scene import SceneConfig
-from tools.bench_sim import add_sim_args, add_timing_args, health_fields, health_line, kernel_profile, sim_config, time_steps, world_counts
+from tools.bench_sim import (
+    add_sim_args, add_timing_args, append_result, health_fields, health_line, kernel_profile, sim_config, time_steps,
+    world_counts,
+)
 
 ACTION_POOL = 16
 """Distinct random action batches cycled through while timing."""
@@ -199,9 +201,7 @@ def main(argv=None):
         print(f"[bench_env]   the env's own part (step without the substeps): {r['env_own_step_ms']:.3f} ms = "
               f"{r['env_own_pct_of_env_step']:.1f} % of the env step", flush=True)
         print(f"[bench_env]   {health_line(r)}", flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(r) + "\n")
+        append_result(args.out, r)
     print("\n| device | worlds | blocks | env steps/s | physics steps/s | env/physics | env's own part | reset | nan "
           "| overflow |")
     print("|---|---|---|---|---|---|---|---|---|---|")

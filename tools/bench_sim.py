@@ -78,6 +78,13 @@ def health_fields(health: SolverHealth, cfg: SimConfig, num_worlds: int) -> dict
     }
 
 
+def append_result(path: str | None, result: dict):
+    """Append ``result`` as one JSON line to ``path`` (``--out``), if given."""
+    if path:
+        with open(path, "a") as f:
+            f.write(json.dumps(result) + "\n")
+
+
 def health_line(r: dict) -> str:
     return (f"overflow worlds={r['overflow_worlds']} (bits {r['overflow_bits']:#x}), iteration-limit worlds="
             f"{r['unconverged_worlds']}, peak rows {r['peak_rows_per_world']}/{r['rows_capacity']} per world, "
@@ -191,9 +198,7 @@ def main(argv=None):
         print(f"[bench_sim]   {r['world_substeps_per_s']:,.0f} world-substeps/s, {r['control_steps_per_s']:,.0f} "
               f"control steps/s (spread {r['spread']:.1%}, nan={r['nan']})", flush=True)
         print(f"[bench_sim]   {health_line(r)}", flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(r) + "\n")
+        append_result(args.out, r)
     print("\n| device | worlds | blocks | cone/iters | world-substeps/s | control steps/s | nan | overflow |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
