@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Full env step vs bare physics (issue 3) and where the physics time goes at 4096 worlds (issue 2
 # target: 2M world-substeps/s). After `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_profile.sh [min|profile|more|envmore|owed|owed2|all]
+# Usage: bash benchmarks/gpu_profile.sh [min|profile|more|envmore|owed|owed2|experts|all]
 #   min: env step at 4096 only; profile (default): baseline physics, env step and kernel profiles
 #   at 4096, smaller buffers, pyramidal with its overflow bits; more: expert over 4096 episodes, env at
 #   1024/8192, CCD box collider, blocks 0; envmore: physics and env at 4096, then more; owed: the
 #   runs still owed (env's own part, solver iteration caps under motion, CCD vs primitive in one
-#   call); owed2: expert with 3-8 blocks, 0 blocks, env at 1024/8192.
+#   call); owed2: expert with 3-8 blocks, 0 blocks, env at 1024/8192; experts: the expert over
+#   4096 episodes for 3-8 blocks, one process per block count running side by side (the GPU is
+#   shared, so only success rates count from this mode, not the rollout times).
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 mode=${1:-profile}
@@ -33,6 +35,14 @@ fi
 if [ "$mode" = "owed2" ]; then  # second call (one call is at most 10 min)
   for n in 8 3 5 6 7 4; do demo --task mixed --objects $n; done
   simb --objects 0; envb --num-envs 1024,8192 --steps 10 --repeats 3
+fi
+if [ "$mode" = "experts" ]; then
+  for n in 8 7 6 5 4 3; do
+    timeout 520 python -m tools.demo --device cuda --num-envs 4096 --quiet --task mixed --objects $n \
+      > "$OUT/demo_$n.log" 2>&1 &
+  done
+  wait
+  for n in 3 4 5 6 7 8; do echo "== demo $n blocks"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
 fi
 if [ "$mode" = "envmore" ]; then simb; envb --num-envs 4096 --steps 10 --repeats 3 --profile; fi
 if [ "$mode" = "more" ] || [ "$mode" = "envmore" ] || [ "$mode" = "all" ]; then

@@ -144,6 +144,7 @@ SIM_OPTIONS = {  # --option: (SimConfig field, type)
     "--iterations": ("solver_iterations", int),
     "--ls-iterations": ("ls_iterations", int),
     "--tolerance": ("tolerance", float),
+    "--ls-tolerance": ("ls_tolerance", float),
     "--constraints-per-world": ("constraints_per_world", int),
     "--contacts-per-world": ("contacts_per_world", int),
     "--substeps": ("substeps", int),
