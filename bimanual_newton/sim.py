@@ -28,7 +28,9 @@ class SimConfig:
     """Physics substep."""
     substeps: int = 20
     """Substeps per control step (0.1 s = the paper's 10 Hz policy with the defaults)."""
-    solver_iterations: int = 20
+    solver_iterations: int = 6
+    """Newton-solver iteration cap per substep. Under motion the slowest of all worlds sets every
+    substep's count; 6 instead of 20: env +27 % at 4096 worlds, scripted expert as good (RESULTS.md)."""
     ls_iterations: int = 20
     tolerance: float = 1e-8
     """Solver stops when the relative cost improvement or gradient falls below this (MuJoCo's default)."""
