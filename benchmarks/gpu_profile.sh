@@ -43,8 +43,8 @@ if [ "$mode" = "experts" ]; then
       > "$OUT/demo_$n.log" 2>&1 &
   done
   wait
-  timeout 300 python -m tools.demo --device cuda --num-envs 4096 --quiet --task mixed --objects 8 > "$OUT/demo_8.log" 2>&1
-  for n in 3 4 5 6 7 8; do echo "== demo $n blocks"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
+  for n in 3 4 5 6 7; do echo "== demo $n blocks"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
+  demo --task mixed --objects 8
 fi
 if [ "$mode" = "envmore" ]; then simb; envb --num-envs 4096 --steps 10 --repeats 3 --profile; fi
 if [ "$mode" = "more" ] || [ "$mode" = "envmore" ] || [ "$mode" = "all" ]; then

@@ -45,8 +45,9 @@ def test_benchmark_options_fill_sim_config():
 
     p = argparse.ArgumentParser()
     add_sim_args(p)
-    cfg = sim_config(p.parse_args(["--iterations", "6", "--box-collider", "ccd", "--tolerance", "1e-6"]))
-    assert (cfg.solver_iterations, cfg.box_collider, cfg.tolerance) == (6, "ccd", 1e-6)
+    args = ["--iterations", "10", "--box-collider", "ccd", "--tolerance", "1e-6", "--ls-tolerance", "0.001"]
+    cfg = sim_config(p.parse_args(args))  # none of these values is a default
+    assert (cfg.solver_iterations, cfg.box_collider, cfg.tolerance, cfg.ls_tolerance) == (10, "ccd", 1e-6, 0.001)
     assert cfg.substeps == SimConfig().substeps
     with pytest.raises(SystemExit, match="substeps must be even.*got 3"):
         sim_config(p.parse_args(["--substeps", "3"]))
