@@ -72,6 +72,14 @@ class SceneConfig:
         gap = self.table_gap if gap is None else gap
         return (-1.0 if arm == 0 else 1.0) * (0.5 * gap + 0.5 * self.table_size[0])
 
+    def region_centre_x(self, arm: int, gap=None):
+        """x of the centre of arm ``arm``'s object and goal regions (and TCP workspace) for a gap.
+
+        The one definition every layer uses (floats, or tensors of per-world gaps). Today the
+        regions sit on the table centre and move with the gap.
+        """
+        return self.table_centre_x(arm, gap)
+
     def park_position(self, slot: int) -> tuple[float, float, float]:
         """Parking spot of object slot ``slot``: spaced out high above the scene."""
         return (0.0, 0.5 * (slot - 0.5 * (self.max_objects - 1)), self.park_height)
