@@ -37,17 +37,25 @@ def _record(env, act, steps: int) -> dict[str, np.ndarray]:
     return {k: np.stack(v) for k, v in rows.items()}
 
 
-def record(steps: int = 30, env_config=None) -> dict[str, np.ndarray]:
-    from bimanual_newton import make_env
+def record(steps: int = 30, link_collisions: bool | None = None) -> dict[str, np.ndarray]:
+    """``link_collisions`` overrides ``PandaConfig.link_collisions`` (None: the default)."""
+    from dataclasses import replace
+
+    from bimanual_newton import EnvConfig, make_env
     from bimanual_newton.expert import ScriptedExpert
     from tools.demo import task_config
 
+    def scene(config):
+        if link_collisions is None:
+            return config
+        return replace(config, scene=replace(config.scene, panda=replace(config.scene.panda, link_collisions=link_collisions)))
+
     out = {}
-    env = make_env(2, "cpu", env_config)
+    env = make_env(2, "cpu", scene(EnvConfig()))
     gen = torch.Generator().manual_seed(0)
     random = torch.rand(steps, 2, 8, generator=gen) * 2 - 1
     out.update({f"random/{k}": v for k, v in _record(env, lambda obs, t: random[t], steps).items()})
-    env = make_env(2, "cpu", task_config("mixed", 2, 0.10, seed=1))
+    env = make_env(2, "cpu", scene(task_config("mixed", 2, 0.10, seed=1)))
     expert = ScriptedExpert(env)
 
     def act(obs, t):
@@ -79,8 +87,10 @@ def main(argv=None):
     parser.add_argument("--out", required=True)
     parser.add_argument("--compare", default=None, metavar="NPZ")
     parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--link-collisions", choices=("on", "off"), default=None,
+                        help="override PandaConfig.link_collisions (compare versions with different defaults)")
     args = parser.parse_args(argv)
-    data = record(args.steps)
+    data = record(args.steps, None if args.link_collisions is None else args.link_collisions == "on")
     np.savez(args.out, **data)
     print(f"wrote {args.out}: {len(data)} arrays, {args.steps} steps each")
     if args.compare:

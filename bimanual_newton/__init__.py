@@ -6,29 +6,44 @@ Public API::
     env = make_env(num_envs=4096, device="cuda")
     obs = env.reset()
     obs, reward, terminated, truncated, info = env.step(actions)
+
+Names are imported on first use, so ``import bimanual_newton.spaces`` (or ``.config``) stays
+light: the env pulls in Newton and torch, the rsl-rl adapter rsl-rl and tensordict.
 """
 
-from .arm_ik import ArmIK, IKConfig
-from .config import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig
-from .env import BimanualEnv, Observation, make_env
-from .expert import ExpertConfig, ScriptedExpert
-from .sim import SimConfig, Simulation, resolve_device
-from .vecenv import RslRlVecEnv
+from __future__ import annotations
 
-__all__ = [
-    "ActionConfig",
-    "ArmIK",
-    "BimanualEnv",
-    "CurriculumConfig",
-    "EnvConfig",
-    "ExpertConfig",
-    "IKConfig",
-    "Observation",
-    "RslRlVecEnv",
-    "ScriptedExpert",
-    "SimConfig",
-    "Simulation",
-    "TaskConfig",
-    "make_env",
-    "resolve_device",
-]
+import importlib
+
+_EXPORTS = {
+    "ActionConfig": "config",
+    "CurriculumConfig": "config",
+    "EnvConfig": "config",
+    "TaskConfig": "config",
+    "ArmIK": "arm_ik",
+    "IKConfig": "arm_ik",
+    "BimanualEnv": "env",
+    "Observation": "env",
+    "make_env": "env",
+    "ExpertConfig": "expert",
+    "ScriptedExpert": "expert",
+    "SimConfig": "sim",
+    "Simulation": "sim",
+    "resolve_device": "sim",
+    "RslRlVecEnv": "vecenv",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

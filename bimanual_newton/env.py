@@ -12,62 +12,26 @@ from __future__ import annotations
 
 import contextlib
 
-from dataclasses import dataclass
-
 import torch
 import warp as wp
 
-import kernels.curriculum as curriculum_kernels
-import kernels.reset as reset_kernels
 from kernels.actions import apply_actions, set_target_rotation
+from kernels.curriculum import accumulate_episode_stats, advance_curriculum
 from kernels.observations import compute_observations, update_tcp_motion
+from kernels.reset import clear_solver_warmstart, sample_episodes
 from kernels.task import begin_episodes, evaluate_task
 from scenes.panda import FINGER_TRAVEL, PAD_HALF_HEIGHT
-from scenes.scene import NUM_ARMS, READY_Q, build_scene
+from scenes.scene import build_scene
 
 from . import spaces
 from .arm_ik import ArmIK, down_rotation_in_base
+from .buffers import EpisodeState, Observation, ObservationBuffers, StepOutputs
 from .config import EnvConfig
+from .curriculum import curriculum_dict, curriculum_rules, initial_curriculum
+from .episodes import episode_sampling
 from .sim import Simulation, resolve_device
 
-
-@dataclass
-class Observation:
-    """Torch views of the observation buffers (layout: :mod:`bimanual_newton.spaces`)."""
-
-    policy: torch.Tensor
-    robot: torch.Tensor
-    objects: torch.Tensor
-    desired_goal: torch.Tensor
-    achieved_goal: torch.Tensor
-    object_mask: torch.Tensor
-    tokens: torch.Tensor
-
-    def as_dict(self) -> dict[str, torch.Tensor]:
-        return dict(self.__dict__)
-
-
-class _ObservationBuffers:
-    """The Warp arrays behind an :class:`Observation`."""
-
-    def __init__(self, n: int, k: int, device):
-        z = lambda *shape: wp.zeros(shape, dtype=wp.float32, device=device)  # noqa: E731
-        self.robot = z(n, NUM_ARMS, spaces.ARM_STATE_DIM)
-        self.objects = z(n, k, spaces.OBJECT_DIM)
-        self.desired = z(n, k, spaces.GOAL_DIM)
-        self.achieved = z(n, k, spaces.GOAL_DIM)
-        self.mask = z(n, k)
-        self.tokens = z(n, k, spaces.TOKEN_DIM)
-        self.policy = z(n, spaces.policy_dim(k))
-
-    def arrays(self) -> list[wp.array]:
-        return [self.robot, self.objects, self.desired, self.achieved, self.mask, self.tokens, self.policy]
-
-    def torch(self) -> Observation:
-        t = wp.to_torch
-        return Observation(policy=t(self.policy), robot=t(self.robot), objects=t(self.objects),
-                           desired_goal=t(self.desired), achieved_goal=t(self.achieved),
-                           object_mask=t(self.mask), tokens=t(self.tokens))
+__all__ = ["BimanualEnv", "Observation", "make_env"]
 
 
 class BimanualEnv:
@@ -91,62 +55,38 @@ class BimanualEnv:
         self.max_episode_length = cfg.task.steps_per_object * int(cfg.curriculum.objects_final)
         dev = self.sim.device
 
-        def zeros(shape, dtype):
-            return wp.zeros(shape, dtype=dtype, device=dev)
-
-        # Per-world episode state.
-        self.actions = zeros((n, spaces.ACTION_DIM), wp.float32)
-        self.tcp_target = zeros((n, NUM_ARMS), wp.vec3)
-        self.tcp_target_rot = zeros((n, NUM_ARMS), wp.quat)
-        self.tcp_prev = zeros((n, NUM_ARMS), wp.vec3)
-        self.tcp_vel = zeros((n, NUM_ARMS), wp.vec3)
-        self.goals = zeros((n, k), wp.vec3)
-        self.num_objects = zeros(n, wp.int32)
-        self.num_handovers = zeros(n, wp.int32)
-        self.object_table = zeros((n, k), wp.int32)
-        self.goal_table = zeros((n, k), wp.int32)
-        self.episode_index = zeros(n, wp.int32)
-        self.episode_step = zeros(n, wp.int32)
-        self.success_steps = zeros(n, wp.int32)
-        self.idle_count = zeros(n, wp.int32)
-        self.last_object_pos = zeros((n, k), wp.vec3)
-        # Step outputs.
-        self.reward = zeros(n, wp.float32)
-        self.success = zeros(n, wp.bool)
-        self.terminated = zeros(n, wp.bool)
-        self.truncated = zeros(n, wp.bool)
-        self.done = zeros(n, wp.int32)
-        self.episode_length = zeros(n, wp.int32)
-        self.end_reason = zeros(n, wp.int32)
-        self.episode_counts = wp.ones(n, dtype=wp.int32, device=dev)
-        """(N,) 1: the running episode counts for the success statistics and curricula; 0 once its step
-        counter was set from outside (e.g. rsl-rl's ``init_at_random_ep_len``: a cut-short episode is no
-        evidence of the policy's skill)."""
-        self._count_finished = zeros(n, wp.int32)
-        self._no_worlds = zeros(n, wp.int32)
-        self._all_worlds = wp.ones(n, dtype=wp.int32, device=dev)
-        self.obs_buf = _ObservationBuffers(n, k, dev)
-        self.final_obs_buf = _ObservationBuffers(n, k, dev)
+        self.episode = EpisodeState.allocate(n, k, dev)
+        """Per-world episode state (actions, TCP targets, goals, counters)."""
+        self.outputs = StepOutputs.allocate(n, dev)
+        """What the last control step reported per world."""
+        self.obs_buf = ObservationBuffers(n, k, dev)
+        self.final_obs_buf = ObservationBuffers(n, k, dev)
+        """The observation each world ended the last step with (before a reset overwrote ``obs_buf``)."""
         # Curricula and success statistics per (object count, handover count).
-        self.curriculum = curriculum_kernels.init_curriculum(cfg.curriculum, device=dev)
-        self.curriculum_stats = zeros((k + 1, k + 1, 2), wp.float32)
-        self.episode_stats = zeros((k + 1, k + 1, 2), wp.float32)
+        self.curriculum = initial_curriculum(cfg.curriculum, device=dev)
+        self.curriculum_stats = wp.zeros((k + 1, k + 1, 2), dtype=wp.float32, device=dev)
+        self.episode_stats = wp.zeros((k + 1, k + 1, 2), dtype=wp.float32, device=dev)
         """Success/episode counts per (objects, handovers) since :meth:`clear_episode_stats`."""
-        self.ready_q = wp.array(READY_Q, dtype=wp.float32, device=dev)
+        self._curriculum_rules = curriculum_rules(cfg.curriculum)
+        self._sampling = episode_sampling(cfg, park_position=self.sim.park_position, dh=self.ik.dh,
+                                          tcp_in_link7=self.ik.tcp_in_link7, device=dev)
+        self._no_worlds = wp.zeros(n, dtype=wp.int32, device=dev)
+        self._all_worlds = wp.ones(n, dtype=wp.int32, device=dev)
 
         self._graph = None
         self._obs = self.obs_buf.torch()
         self._final_obs = self.final_obs_buf.torch()
-        self._actions_t = wp.to_torch(self.actions)
+        self._actions_t = wp.to_torch(self.episode.actions)
+        out = self.outputs
         self.info = {
-            "success": wp.to_torch(self.success),
-            "num_objects": wp.to_torch(self.num_objects),
-            "num_handovers": wp.to_torch(self.num_handovers),
-            "episode_length": wp.to_torch(self.episode_length),
+            "success": wp.to_torch(out.success),
+            "num_objects": wp.to_torch(self.episode.num_objects),
+            "num_handovers": wp.to_torch(self.episode.num_handovers),
+            "episode_length": wp.to_torch(out.episode_length),
             "final_observation": self._final_obs,
             "curriculum": wp.to_torch(self.curriculum),
             "table_gap": wp.to_torch(self.sim.table_gap),  # of the episode now running
-            "end_reason": wp.to_torch(self.end_reason),  # kernels.task.END_REASONS[code]; 0 while running
+            "end_reason": wp.to_torch(out.end_reason),  # kernels.task.END_REASONS[code]; 0 while running
         }
         # On CUDA the env works on a stream of its own: CUDA cannot capture a graph on torch's
         # legacy default stream. Device-side waits order it with the caller's stream (no host sync).
@@ -166,13 +106,12 @@ class BimanualEnv:
     @property
     def curriculum_values(self) -> dict[str, float]:
         """Current table gap, opposite-goal probability and object count (reads the device)."""
-        gap, opposite, objects = self.curriculum.numpy().tolist()
-        return {"table_gap": gap, "opposite_goal_prob": opposite, "object_count": objects}
+        return curriculum_dict(self.curriculum.numpy().tolist())
 
     def reset(self) -> Observation:
         """Start a new episode in every world."""
         with self._scoped_stream():
-            self._reset_worlds(self._all_worlds, count_finished=False)
+            self._reset_worlds(self._all_worlds)
         return self._obs
 
     def step(self, actions: torch.Tensor):
@@ -195,8 +134,8 @@ class BimanualEnv:
                         self._step_body()
                     self._graph = capture.graph
                 wp.capture_launch(self._graph, stream=self._stream)
-        t = wp.to_torch
-        return self._obs, t(self.reward), t(self.terminated), t(self.truncated), self.info
+        t, out = wp.to_torch, self.outputs
+        return self._obs, t(out.reward), t(out.terminated), t(out.truncated), self.info
 
     def refresh_observations(self) -> Observation:
         """Recompute TCP poses and observations from the current state (after editing it by hand)."""
@@ -214,74 +153,88 @@ class BimanualEnv:
 
     def _step_body(self, physics: bool = True):
         """One control step's launches; ``physics=False`` leaves out the substeps (to time the rest)."""
-        cfg, sim, idx = self.config, self.sim, self.sim.scene.indices
-        dev, n = sim.device, self.num_envs
-        a = cfg.action
-        wp.launch(apply_actions, dim=(n, NUM_ARMS), device=dev, inputs=[
-            self.actions, self.ik.tcp_pose, sim.table_gap, idx.arm_q_start,
-            a.max_tcp_speed * sim.config.control_dt, a.target_filter,
-            wp.vec3(a.workspace_x[0], a.workspace_y[0], a.workspace_z[0]),
-            wp.vec3(a.workspace_x[1], a.workspace_y[1], a.workspace_z[1]),
-            cfg.scene.table_size[0], cfg.scene.table_top, FINGER_TRAVEL,
-        ], outputs=[self.tcp_target, sim.control.joint_target_q])
-        self.ik.solve(self.tcp_target, self.tcp_target_rot)
+        self._apply_actions()
+        self.ik.solve(self.episode.tcp_target, self.episode.tcp_target_rot)
         if physics:
-            sim.simulate()
+            self.sim.simulate()
         self.ik.forward()
         self._update_tcp_motion(self._no_worlds, update_unmasked=True)
         self._evaluate_task()
-        # The observation each world ended this step with; _reset_worlds then writes obs_buf for all.
+        # The observation each world ended this step with; the reset then writes obs_buf for all.
         self._compute_observations(self.final_obs_buf)
-        self._reset_worlds(self.done, count_finished=True)
+        self._count_finished_episodes()
+        self._reset_worlds(self.outputs.done)
+
+    def _apply_actions(self):
+        sim, a, ep = self.sim, self.config.action, self.episode
+        apply_actions(
+            actions=ep.actions, tcp_pose=self.ik.tcp_pose, table_gap=sim.table_gap,
+            arm_q_start=sim.scene.indices.arm_q_start, max_step=a.max_tcp_speed * sim.config.control_dt,
+            filter_weight=a.target_filter,
+            workspace_lo=wp.vec3(a.workspace_x[0], a.workspace_y[0], a.workspace_z[0]),
+            workspace_hi=wp.vec3(a.workspace_x[1], a.workspace_y[1], a.workspace_z[1]),
+            table_width=self.config.scene.table_size[0], table_top=self.config.scene.table_top,
+            finger_travel=FINGER_TRAVEL, tcp_target=ep.tcp_target, joint_target_q=sim.control.joint_target_q,
+        )
 
     def _evaluate_task(self):
-        cfg, sim, idx = self.config, self.sim, self.sim.scene.indices
-        t, top = cfg.task, cfg.scene.table_top
-        wp.launch(evaluate_task, dim=self.num_envs, device=sim.device, inputs=[
-            sim.state_0.joint_q, idx.object_q_start, sim.object_active, self.goals, self.num_objects,
-            self.ik.tcp_pose, t.success_distance, t.steps_per_object, t.steps_after_success, t.idle_steps,
-            t.idle_motion, top - t.fall_height, top + PAD_HALF_HEIGHT + t.table_contact_height,
-            self.episode_step, self.success_steps, self.idle_count, self.last_object_pos, self.episode_counts,
-        ], outputs=[self.reward, self.success, self.terminated, self.truncated, self.done, self.episode_length,
-                    self.end_reason, self._count_finished])
+        sim, t, top, ep, out = self.sim, self.config.task, self.config.scene.table_top, self.episode, self.outputs
+        evaluate_task(
+            joint_q=sim.state_0.joint_q, object_q_start=sim.scene.indices.object_q_start,
+            object_active=sim.object_active, goals=ep.goals, num_objects=ep.num_objects, tcp_pose=self.ik.tcp_pose,
+            success_distance=t.success_distance, steps_per_object=t.steps_per_object,
+            steps_after_success=t.steps_after_success, idle_steps=t.idle_steps, idle_motion=t.idle_motion,
+            fall_z=top - t.fall_height, table_hit_z=top + PAD_HALF_HEIGHT + t.table_contact_height,
+            episode_step=ep.episode_step, success_steps=ep.success_steps, idle_count=ep.idle_count,
+            last_object_pos=ep.last_object_pos, episode_counts=ep.episode_counts, reward=out.reward,
+            success=out.success, terminated=out.terminated, truncated=out.truncated, done=out.done,
+            episode_length=out.episode_length, end_reason=out.end_reason, count_finished=out.count_finished,
+        )
 
-    def _compute_observations(self, buf: _ObservationBuffers):
-        sim, idx = self.sim, self.sim.scene.indices
-        wp.launch(compute_observations, dim=self.num_envs, device=sim.device, inputs=[
-            self.ik.tcp_pose, self.tcp_vel, sim.state_0.joint_q, idx.arm_q_start, idx.object_q_start,
-            sim.object_active, self.goals, self.config.scene.table_top, int(self.config.task.hide_partner_arm),
-        ], outputs=buf.arrays())
+    def _compute_observations(self, buf: ObservationBuffers):
+        sim = self.sim
+        compute_observations(
+            tcp_pose=self.ik.tcp_pose, tcp_vel=self.episode.tcp_vel, joint_q=sim.state_0.joint_q,
+            arm_q_start=sim.scene.indices.arm_q_start, object_q_start=sim.scene.indices.object_q_start,
+            object_active=sim.object_active, goals=self.episode.goals, table_top=self.config.scene.table_top,
+            hide_partner_arm=self.config.task.hide_partner_arm, **buf.outputs(),
+        )
 
     def _update_tcp_motion(self, reset_mask: wp.array, update_unmasked: bool):
-        wp.launch(update_tcp_motion, dim=(self.num_envs, NUM_ARMS), device=self.sim.device, inputs=[
-            self.ik.tcp_pose, reset_mask, int(update_unmasked), 1.0 / self.sim.config.control_dt,
-        ], outputs=[self.tcp_prev, self.tcp_vel, self.tcp_target])
+        ep = self.episode
+        update_tcp_motion(
+            tcp_pose=self.ik.tcp_pose, reset_mask=reset_mask, update_unmasked=update_unmasked,
+            inv_control_dt=1.0 / self.sim.config.control_dt, tcp_prev=ep.tcp_prev, tcp_vel=ep.tcp_vel,
+            tcp_target=ep.tcp_target,
+        )
 
-    def _reset_worlds(self, mask: wp.array, count_finished: bool):
-        """Restart the masked worlds: statistics, curriculum, new episode, layout, observations."""
-        cfg, sim, idx = self.config, self.sim, self.sim.scene.indices
-        if count_finished:
-            for stats in (self.curriculum_stats, self.episode_stats):
-                curriculum_kernels.accumulate_episode_stats(
-                    count_mask=self._count_finished, success=self.success, num_objects=self.num_objects,
-                    num_handovers=self.num_handovers, stats=stats)
-            curriculum_kernels.advance_curriculum(
-                config=cfg.curriculum, stats=self.curriculum_stats, curriculum=self.curriculum)
-        reset_kernels.sample_episodes(
-            reset_mask=mask, seed=cfg.seed, episode_index=self.episode_index, curriculum=self.curriculum,
-            task=cfg.task, curriculum_config=cfg.curriculum, scene=cfg.scene, sim=sim, ik=self.ik,
-            ready_q=self.ready_q, goals=self.goals, num_objects=self.num_objects,
-            num_handovers=self.num_handovers, object_table=self.object_table, goal_table=self.goal_table,
+    def _count_finished_episodes(self):
+        """Add the episodes that ended this step to the statistics, then let the curricula advance."""
+        ep, out = self.episode, self.outputs
+        for stats in (self.curriculum_stats, self.episode_stats):
+            accumulate_episode_stats(count_mask=out.count_finished, success=out.success,
+                                     num_objects=ep.num_objects, num_handovers=ep.num_handovers, stats=stats)
+        if self.config.curriculum.mode == "success":
+            advance_curriculum(rules=self._curriculum_rules, stats=self.curriculum_stats, curriculum=self.curriculum)
+
+    def _reset_worlds(self, mask: wp.array):
+        """Restart the masked worlds: new episode, layout, TCP targets, counters, observations."""
+        sim, idx, ep = self.sim, self.sim.scene.indices, self.episode
+        sample_episodes(
+            reset_mask=mask, seed=self.config.seed, curriculum=self.curriculum, sampling=self._sampling,
+            arm_q_start=idx.arm_q_start, arm_dof_start=idx.arm_dof_start, object_q_start=idx.object_q_start,
+            object_dof_start=idx.object_dof_start, episode_index=ep.episode_index, table_gap=sim.table_gap,
+            base_offset=sim.base_offset, num_objects=ep.num_objects, object_active=sim.object_active, goals=ep.goals,
+            num_handovers=ep.num_handovers, object_table=ep.object_table, goal_table=ep.goal_table,
+            joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd, joint_target_q=sim.control.joint_target_q,
         )
         sim.apply_layout(mask)
-        wp.launch(set_target_rotation, dim=(self.num_envs, NUM_ARMS), device=sim.device,
-                  inputs=[sim.model.joint_X_p, idx.arm_root_joint, down_rotation_in_base()],
-                  outputs=[self.tcp_target_rot])
-        reset_kernels.clear_solver_warmstart(reset_mask=mask, solver=sim.solver)
-        wp.launch(begin_episodes, dim=self.num_envs, device=sim.device,
-                  inputs=[mask, sim.state_0.joint_q, idx.object_q_start],
-                  outputs=[self.episode_step, self.success_steps, self.idle_count, self.last_object_pos,
-                           self.episode_counts])
+        set_target_rotation(joint_X_p=sim.model.joint_X_p, arm_root_joint=idx.arm_root_joint,
+                            rot_in_base=down_rotation_in_base(), tcp_target_rot=ep.tcp_target_rot)
+        clear_solver_warmstart(reset_mask=mask, qacc_warmstart=sim.solver.mjw_data.qacc_warmstart)
+        begin_episodes(reset_mask=mask, joint_q=sim.state_0.joint_q, object_q_start=idx.object_q_start,
+                       episode_step=ep.episode_step, success_steps=ep.success_steps, idle_count=ep.idle_count,
+                       last_object_pos=ep.last_object_pos, episode_counts=ep.episode_counts)
         self.ik.forward()
         self._update_tcp_motion(mask, update_unmasked=False)
         self._compute_observations(self.obs_buf)

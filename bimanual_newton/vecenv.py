@@ -19,7 +19,7 @@ What rsl-rl gets, and how much is copied:
   rsl-rl reads them.
 - ``episode_length_buf``: the env's per-world step counter (int32) itself; assigning to the
   attribute (as ``learn(init_at_random_ep_len=True)`` does) writes into the env's counter and
-  leaves the episodes it cuts short out of the curricula's success statistics (``env.episode_counts``).
+  leaves the episodes it cuts short out of the curricula's success statistics (``env.episode.episode_counts``).
 - ``extras["log"]``: a new dict of 0-d tensors every step (the runner keeps all of them until the
   end of the iteration and logs their mean); computed on the device, no host synchronisation.
 
@@ -57,9 +57,9 @@ class RslRlVecEnv(VecEnv):
         objects ends earlier (``steps_per_object`` per object of that world)."""
         self.device = env.torch_device
         self.cfg = env.config
-        self._episode_step = wp.to_torch(env.episode_step)
-        self._episode_counts = wp.to_torch(env.episode_counts)
-        self._dones = wp.to_torch(env.done)
+        self._episode_step = wp.to_torch(env.episode.episode_step)
+        self._episode_counts = wp.to_torch(env.episode.episode_counts)
+        self._dones = wp.to_torch(env.outputs.done)
         self._success = env.info["success"]
         self._curriculum = env.info["curriculum"]
         self._success_rate = torch.zeros((), dtype=torch.float32, device=self.device)

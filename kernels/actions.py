@@ -4,6 +4,15 @@ from __future__ import annotations
 
 import warp as wp
 
+from kernels.layout import region_centre_x
+from scenes.layout import FINGER_Q
+from scenes.spaces import ACT_DELTA, ACT_FINGER, ARM_ACTION_DIM
+
+ACTION_DELTA = wp.constant(ACT_DELTA.start)
+ACTION_FINGER = wp.constant(ACT_FINGER)
+ACTION_STRIDE = wp.constant(ARM_ACTION_DIM)
+FINGER_0 = wp.constant(FINGER_Q)
+
 
 @wp.func
 def arm_sign(arm: int) -> float:
@@ -16,12 +25,12 @@ def workspace_point(arm: int, gap: float, table_width: float, table_top: float, 
     """World point of arm-local workspace coordinates ``u`` = (towards the gap, along the table
     as seen by that arm, height above the table top); arm 1's frame is arm 0's turned by 180 degrees."""
     s = arm_sign(arm)
-    table_x = s * (0.5 * gap + 0.5 * table_width)
-    return wp.vec3(table_x - s * u[0], -s * u[1], table_top + u[2])
+    centre_x = region_centre_x(arm, gap, table_width)
+    return wp.vec3(centre_x - s * u[0], -s * u[1], table_top + u[2])
 
 
 @wp.kernel
-def apply_actions(
+def apply_actions_kernel(
     actions: wp.array2d[wp.float32],  # (N, 8) [dx, dy, dz, finger] per arm, in [-1, 1]
     tcp_pose: wp.array2d[wp.transform],  # (N, 2) measured TCP pose (world)
     table_gap: wp.array[wp.float32],  # (N,)
@@ -39,7 +48,7 @@ def apply_actions(
 ):
     """One thread per (world, arm): TCP target = TCP + a * step, low-pass filtered, clipped to the workspace."""
     w, arm = wp.tid()
-    a0 = arm * 4
+    a0 = arm * ACTION_STRIDE + ACTION_DELTA
     delta = wp.vec3(
         wp.clamp(actions[w, a0 + 0], -1.0, 1.0),
         wp.clamp(actions[w, a0 + 1], -1.0, 1.0),
@@ -55,14 +64,14 @@ def apply_actions(
         wp.clamp(filtered[2], wp.min(lo[2], hi[2]), wp.max(lo[2], hi[2])),
     )
     # Finger command: -1 closes, +1 opens fully; each finger travels half the opening.
-    finger = 0.5 * (wp.clamp(actions[w, a0 + 3], -1.0, 1.0) + 1.0) * finger_travel
-    start = arm_q_start[w, arm]
-    joint_target_q[start + 7] = finger
-    joint_target_q[start + 8] = finger
+    finger = 0.5 * (wp.clamp(actions[w, arm * ACTION_STRIDE + ACTION_FINGER], -1.0, 1.0) + 1.0) * finger_travel
+    start = arm_q_start[w, arm] + FINGER_0
+    joint_target_q[start + 0] = finger
+    joint_target_q[start + 1] = finger
 
 
 @wp.kernel
-def set_target_rotation(
+def set_target_rotation_kernel(
     joint_X_p: wp.array[wp.transform],
     arm_root_joint: wp.array2d[wp.int32],  # (N, 2)
     rot_in_base: wp.quat,
@@ -72,3 +81,22 @@ def set_target_rotation(
     """One thread per (world, arm): the held TCP orientation (pointing down) in the world frame."""
     w, arm = wp.tid()
     tcp_target_rot[w, arm] = wp.transform_get_rotation(joint_X_p[arm_root_joint[w, arm]]) * rot_in_base
+
+
+# --- host side ----------------------------------------------------------------------------
+def apply_actions(
+    *, actions: wp.array, tcp_pose: wp.array, table_gap: wp.array, arm_q_start: wp.array, max_step: float,
+    filter_weight: float, workspace_lo: wp.vec3, workspace_hi: wp.vec3, table_width: float, table_top: float,
+    finger_travel: float, tcp_target: wp.array, joint_target_q: wp.array,
+):
+    """Turn the (N, 8) actions into filtered, clipped TCP targets and finger joint targets."""
+    wp.launch(apply_actions_kernel, dim=tcp_target.shape, device=actions.device, inputs=[
+        actions, tcp_pose, table_gap, arm_q_start, max_step, filter_weight, workspace_lo, workspace_hi,
+        table_width, table_top, finger_travel,
+    ], outputs=[tcp_target, joint_target_q])
+
+
+def set_target_rotation(*, joint_X_p: wp.array, arm_root_joint: wp.array, rot_in_base: wp.quat, tcp_target_rot: wp.array):
+    """Hold every TCP pointing down: its world orientation from each arm's base pose."""
+    wp.launch(set_target_rotation_kernel, dim=tcp_target_rot.shape, device=tcp_target_rot.device,
+              inputs=[joint_X_p, arm_root_joint, rot_in_base], outputs=[tcp_target_rot])

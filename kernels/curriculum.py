@@ -7,18 +7,22 @@ most one rule (:func:`advance_curriculum`, TASK.md "Curricula") and, when it cha
 value, starts a new statistics window. Nothing leaves the device, so both run inside the
 env's CUDA graph.
 
-``curriculum`` (3,) float32 = [table gap [m], opposite-goal probability, object count];
-the fractional part of the object count is the chance of one more object.
+``curriculum`` (3,) float32, slots ``CURRICULUM_GAP`` (table gap [m]), ``CURRICULUM_OPPOSITE``
+(opposite-goal probability) and ``CURRICULUM_OBJECTS`` (object count; its fractional part is
+the chance of one more object).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import warp as wp
 
-if TYPE_CHECKING:
-    from bimanual_newton.config import CurriculumConfig
+CURRICULUM_GAP = wp.constant(0)
+CURRICULUM_OPPOSITE = wp.constant(1)
+CURRICULUM_OBJECTS = wp.constant(2)
+CURRICULUM_NAMES = ("table_gap", "opposite_goal_prob", "object_count")
+"""Name of each curriculum slot (index = slot)."""
 
 COUNT_EPS = 1.0e-4
 """Tolerance on the object count: 2.00001 counts as 2 (float sums of the step)."""
@@ -63,20 +67,27 @@ def rule_fires(successes: float, episodes: float, min_episodes: float, threshold
     return episodes >= min_episodes and successes > threshold * episodes and value < final
 
 
+@wp.struct
+class CurriculumRules:
+    """Step, final value and success threshold of each rule; built from ``CurriculumConfig``."""
+
+    gap_step: float
+    gap_final: float
+    gap_threshold: float
+    opposite_step: float
+    opposite_final: float
+    opposite_threshold: float
+    objects_step: float
+    objects_final: float
+    objects_threshold: float
+    min_episodes: float
+
+
 @wp.kernel
 def advance_curriculum_kernel(
-    gap_step: float,
-    gap_final: float,
-    gap_threshold: float,
-    opposite_step: float,
-    opposite_final: float,
-    opposite_threshold: float,
-    objects_step: float,
-    objects_final: float,
-    objects_threshold: float,
-    min_episodes: float,
+    r: CurriculumRules,
     # outputs
-    curriculum: wp.array[wp.float32],  # (3,) [gap, opposite-goal probability, object count]
+    curriculum: wp.array[wp.float32],  # (3,) CURRICULUM_* slots
     stats: wp.array3d[wp.float32],  # (K+1, K+1, 2) read; zeroed after a change
 ):
     """One thread: apply at most one curriculum rule (opposite, gap, objects) and reset the window.
@@ -87,15 +98,15 @@ def advance_curriculum_kernel(
     its threshold. Each rule needs ``min_episodes`` episodes in its statistic; values are
     clamped to their final values, and a value at its final value never fires.
     """
-    gap = curriculum[0]
-    opposite = curriculum[1]
-    objects = curriculum[2]
+    gap = curriculum[CURRICULUM_GAP]
+    opposite = curriculum[CURRICULUM_OPPOSITE]
+    objects = curriculum[CURRICULUM_OBJECTS]
     changed = False
-    if rule_fires(stats[1, 0, 0], stats[1, 0, 1], min_episodes, opposite_threshold, opposite, opposite_final):
-        curriculum[1] = wp.min(opposite + opposite_step, opposite_final)
+    if rule_fires(stats[1, 0, 0], stats[1, 0, 1], r.min_episodes, r.opposite_threshold, opposite, r.opposite_final):
+        curriculum[CURRICULUM_OPPOSITE] = wp.min(opposite + r.opposite_step, r.opposite_final)
         changed = True
-    elif stats.shape[0] > 2 and rule_fires(stats[2, 1, 0], stats[2, 1, 1], min_episodes, gap_threshold, gap, gap_final):
-        curriculum[0] = wp.min(gap + gap_step, gap_final)
+    elif stats.shape[0] > 2 and rule_fires(stats[2, 1, 0], stats[2, 1, 1], r.min_episodes, r.gap_threshold, gap, r.gap_final):
+        curriculum[CURRICULUM_GAP] = wp.min(gap + r.gap_step, r.gap_final)
         changed = True
     else:
         n = wp.clamp(int(wp.ceil(objects - COUNT_EPS)), 0, stats.shape[0] - 1)
@@ -104,8 +115,8 @@ def advance_curriculum_kernel(
         for h in range(stats.shape[1]):
             successes += stats[n, h, 0]
             episodes += stats[n, h, 1]
-        if rule_fires(successes, episodes, min_episodes, objects_threshold, objects, objects_final):
-            curriculum[2] = wp.min(objects + objects_step, objects_final)
+        if rule_fires(successes, episodes, r.min_episodes, r.objects_threshold, objects, r.objects_final):
+            curriculum[CURRICULUM_OBJECTS] = wp.min(objects + r.objects_step, r.objects_final)
             changed = True
     if changed:
         for i in range(stats.shape[0]):
@@ -115,12 +126,6 @@ def advance_curriculum_kernel(
 
 
 # --- host side ----------------------------------------------------------------------------
-def init_curriculum(config: CurriculumConfig, device=None) -> wp.array:
-    """(3,) float32 [gap_initial, opposite_initial, objects_initial] on ``device``."""
-    values = [config.gap_initial, config.opposite_initial, config.objects_initial]
-    return wp.array(values, dtype=wp.float32, device=device)
-
-
 def accumulate_episode_stats(
     *, count_mask: wp.array, success: wp.array, num_objects: wp.array, num_handovers: wp.array, stats: wp.array
 ):
@@ -130,12 +135,6 @@ def accumulate_episode_stats(
               inputs=[count_mask, success, num_objects, num_handovers], outputs=[stats])
 
 
-def advance_curriculum(*, config: CurriculumConfig, stats: wp.array, curriculum: wp.array):
-    """Apply the success rules once (``mode="success"``); ``mode="fixed"`` leaves everything as is."""
-    if config.mode == "fixed":
-        return
-    c = config
-    wp.launch(advance_curriculum_kernel, dim=1, device=stats.device, inputs=[
-        c.gap_step, c.gap_final, c.gap_threshold, c.opposite_step, c.opposite_final, c.opposite_threshold,
-        c.objects_step, c.objects_final, c.objects_threshold, float(c.min_episodes),
-    ], outputs=[curriculum, stats])
+def advance_curriculum(*, rules: CurriculumRules, stats: wp.array, curriculum: wp.array):
+    """Apply the success rules once: at most one value advances, and its statistics window restarts."""
+    wp.launch(advance_curriculum_kernel, dim=1, device=stats.device, inputs=[rules], outputs=[curriculum, stats])

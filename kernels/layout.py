@@ -11,6 +11,19 @@ import warp as wp
 
 
 @wp.func
+def table_centre_x(arm: int, gap: float, table_width: float) -> float:
+    """x of arm ``arm``'s table centre; the same formula as ``scenes.scene.SceneConfig.table_centre_x``."""
+    return wp.where(arm == 0, -1.0, 1.0) * (0.5 * gap + 0.5 * table_width)
+
+
+@wp.func
+def region_centre_x(arm: int, gap: float, table_width: float) -> float:
+    """x of the centre of arm ``arm``'s object and goal regions and TCP workspace
+    (``scenes.scene.SceneConfig.region_centre_x``)."""
+    return table_centre_x(arm, gap, table_width)
+
+
+@wp.func
 def arm_base_transform(
     arm: int, gap: float, table_width: float, table_top: float, mount: wp.vec2, offset: wp.vec3
 ) -> wp.transform:
@@ -22,7 +35,7 @@ def arm_base_transform(
     yaw = -sign * wp.HALF_PI + offset[2]
     c = wp.cos(yaw)
     s = wp.sin(yaw)
-    table_x = sign * (0.5 * gap + 0.5 * table_width)
+    table_x = table_centre_x(arm, gap, table_width)
     x = table_x - sign * mount[0] + offset[0] * c - offset[1] * s
     y = -sign * mount[1] + offset[0] * s + offset[1] * c
     return wp.transform(wp.vec3(x, y, table_top), wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw))
@@ -46,8 +59,7 @@ def apply_world_layout(
     if world_mask[w] == 0:
         return
     gap = table_gap[w]
-    sign = wp.where(arm == 0, -1.0, 1.0)
-    table_x = sign * (0.5 * gap + 0.5 * table_width)
+    table_x = table_centre_x(arm, gap, table_width)
     joint_X_p[table_joint[w, arm]] = wp.transform(wp.vec3(table_x, 0.0, 0.5 * table_top), wp.quat_identity())
     joint_X_p[arm_root_joint[w, arm]] = arm_base_transform(arm, gap, table_width, table_top, mount, base_offset[w, arm])
 

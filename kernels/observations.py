@@ -8,11 +8,42 @@ from __future__ import annotations
 
 import warp as wp
 
-from kernels.mirror import canonical_quat  # the one sign rule that makes M an exact involution
+from scenes import spaces
+from scenes.layout import FINGER_Q, NUM_ARMS
+
+# The layout of scenes.spaces as kernel constants (offsets into the rows written below).
+ROBOT_DIM = wp.constant(spaces.ROBOT_DIM)
+ARM_STATE_DIM = wp.constant(spaces.ARM_STATE_DIM)
+OBJECT_DIM = wp.constant(spaces.OBJECT_DIM)
+GOAL_DIM = wp.constant(spaces.GOAL_DIM)
+TCP_POS = wp.constant(spaces.TCP_POS.start)
+TCP_VEL = wp.constant(spaces.TCP_VEL.start)
+FINGER_WIDTH = wp.constant(spaces.FINGER_WIDTH)
+OBJ_POS = wp.constant(spaces.OBJ_POS.start)
+OBJ_QUAT = wp.constant(spaces.OBJ_QUAT.start)
+TOKEN_ROBOT = wp.constant(spaces.TOKEN_ROBOT.start)
+TOKEN_OBJECT = wp.constant(spaces.TOKEN_OBJECT.start)
+TOKEN_GOAL = wp.constant(spaces.TOKEN_GOAL.start)
+FINGER_0 = wp.constant(FINGER_Q)
+
+
+@wp.func
+def canonical_quat(q: wp.quat) -> wp.quat:
+    """Of ``q`` and ``-q`` (x y z w) the one whose first nonzero of (w, z, y, x) is positive.
+
+    The sign rule of ``bimanual_newton.mirror.canonical_quat``: with it the mirror map is an
+    exact involution on observed orientations.
+    """
+    flip = q[3] < 0.0 or (
+        q[3] == 0.0 and (q[2] < 0.0 or (q[2] == 0.0 and (q[1] < 0.0 or (q[1] == 0.0 and q[0] < 0.0))))
+    )
+    if flip:
+        return wp.quat(-q[0], -q[1], -q[2], -q[3])
+    return q
 
 
 @wp.kernel
-def update_tcp_motion(
+def update_tcp_motion_kernel(
     tcp_pose: wp.array2d[wp.transform],  # (N, 2) TCP pose now
     reset_mask: wp.array[wp.int32],  # (N,) 1: the world was just reset (no velocity history)
     update_unmasked: int,  # 1: also advance the worlds that were not reset
@@ -35,7 +66,7 @@ def update_tcp_motion(
 
 
 @wp.kernel
-def compute_observations(
+def compute_observations_kernel(
     tcp_pose: wp.array2d[wp.transform],  # (N, 2)
     tcp_vel: wp.array2d[wp.vec3],  # (N, 2)
     joint_q: wp.array[wp.float32],
@@ -58,18 +89,18 @@ def compute_observations(
     w = wp.tid()
     num_slots = object_q_start.shape[1]
     origin = wp.vec3(0.0, 0.0, table_top)
-    for arm in range(2):
+    for arm in range(NUM_ARMS):
         visible = float(1.0)
         if hide_partner_arm != 0 and arm == 1:
             visible = 0.0
         p = (wp.transform_get_translation(tcp_pose[w, arm]) - origin) * visible
         v = tcp_vel[w, arm] * visible
         start = arm_q_start[w, arm]
-        width = (joint_q[start + 7] + joint_q[start + 8]) * visible
+        width = (joint_q[start + FINGER_0] + joint_q[start + FINGER_0 + 1]) * visible
         for c in range(3):
-            robot[w, arm, c] = p[c]
-            robot[w, arm, 3 + c] = v[c]
-        robot[w, arm, 6] = width
+            robot[w, arm, TCP_POS + c] = p[c]
+            robot[w, arm, TCP_VEL + c] = v[c]
+        robot[w, arm, FINGER_WIDTH] = width
     for k in range(num_slots):
         active = float(object_active[w, k])
         q0 = object_q_start[w, k]
@@ -78,24 +109,47 @@ def compute_observations(
         goal = (goals[w, k] - origin) * active
         mask[w, k] = active
         for c in range(3):
-            objects[w, k, c] = pos[c]
+            objects[w, k, OBJ_POS + c] = pos[c]
             achieved[w, k, c] = pos[c]
             desired[w, k, c] = goal[c]
         for c in range(4):
-            objects[w, k, 3 + c] = quat[c] * active
+            objects[w, k, OBJ_QUAT + c] = quat[c] * active
         # token = [robot (14), object (7), goal (3)]
-        for arm in range(2):
-            for c in range(7):
-                tokens[w, k, arm * 7 + c] = robot[w, arm, c]
-        for c in range(7):
-            tokens[w, k, 14 + c] = objects[w, k, c]
-        for c in range(3):
-            tokens[w, k, 21 + c] = desired[w, k, c]
-    for arm in range(2):
-        for c in range(7):
-            policy[w, arm * 7 + c] = robot[w, arm, c]
+        for arm in range(NUM_ARMS):
+            for c in range(ARM_STATE_DIM):
+                tokens[w, k, TOKEN_ROBOT + arm * ARM_STATE_DIM + c] = robot[w, arm, c]
+        for c in range(OBJECT_DIM):
+            tokens[w, k, TOKEN_OBJECT + c] = objects[w, k, c]
+        for c in range(GOAL_DIM):
+            tokens[w, k, TOKEN_GOAL + c] = desired[w, k, c]
+    # policy = [robot (14), objects (7 K), goals (3 K)]
+    for arm in range(NUM_ARMS):
+        for c in range(ARM_STATE_DIM):
+            policy[w, arm * ARM_STATE_DIM + c] = robot[w, arm, c]
+    goals_start = ROBOT_DIM + num_slots * OBJECT_DIM
     for k in range(num_slots):
-        for c in range(7):
-            policy[w, 14 + k * 7 + c] = objects[w, k, c]
-        for c in range(3):
-            policy[w, 14 + num_slots * 7 + k * 3 + c] = desired[w, k, c]
+        for c in range(OBJECT_DIM):
+            policy[w, ROBOT_DIM + k * OBJECT_DIM + c] = objects[w, k, c]
+        for c in range(GOAL_DIM):
+            policy[w, goals_start + k * GOAL_DIM + c] = desired[w, k, c]
+
+
+# --- host side ----------------------------------------------------------------------------
+def update_tcp_motion(
+    *, tcp_pose: wp.array, reset_mask: wp.array, update_unmasked: bool, inv_control_dt: float,
+    tcp_prev: wp.array, tcp_vel: wp.array, tcp_target: wp.array,
+):
+    """TCP velocities over the last control step; reset worlds restart their history (and action filter) at the TCP."""
+    wp.launch(update_tcp_motion_kernel, dim=tcp_pose.shape, device=tcp_pose.device,
+              inputs=[tcp_pose, reset_mask, int(update_unmasked), inv_control_dt], outputs=[tcp_prev, tcp_vel, tcp_target])
+
+
+def compute_observations(
+    *, tcp_pose: wp.array, tcp_vel: wp.array, joint_q: wp.array, arm_q_start: wp.array, object_q_start: wp.array,
+    object_active: wp.array, goals: wp.array, table_top: float, hide_partner_arm: bool, robot: wp.array,
+    objects: wp.array, desired: wp.array, achieved: wp.array, mask: wp.array, tokens: wp.array, policy: wp.array,
+):
+    """Write every observation buffer (layout ``scenes.spaces``) of every world."""
+    wp.launch(compute_observations_kernel, dim=robot.shape[0], device=robot.device, inputs=[
+        tcp_pose, tcp_vel, joint_q, arm_q_start, object_q_start, object_active, goals, table_top, int(hide_partner_arm),
+    ], outputs=[robot, objects, desired, achieved, mask, tokens, policy])

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import warp as wp
 
+from scenes.layout import NUM_ARMS
+
 
 END_NONE = wp.constant(0)
 END_SUCCESS = wp.constant(1)
@@ -17,7 +19,7 @@ END_REASONS = ("running", "success", "time limit", "idle", "block fell", "pad hi
 
 
 @wp.kernel
-def evaluate_task(
+def evaluate_task_kernel(
     joint_q: wp.array[wp.float32],
     object_q_start: wp.array2d[wp.int32],  # (N, K)
     object_active: wp.array2d[wp.int32],  # (N, K)
@@ -74,7 +76,7 @@ def evaluate_task(
             if p[2] < fall_z:
                 fell = True
     hit = bool(False)
-    for arm in range(2):
+    for arm in range(NUM_ARMS):
         tcp = wp.transform_get_translation(tcp_pose[w, arm])
         finite = finite and wp.isfinite(tcp[0]) and wp.isfinite(tcp[1]) and wp.isfinite(tcp[2])
         if tcp[2] < table_hit_z:
@@ -118,7 +120,7 @@ def evaluate_task(
 
 
 @wp.kernel
-def begin_episodes(
+def begin_episodes_kernel(
     reset_mask: wp.array[wp.int32],  # (N,)
     joint_q: wp.array[wp.float32],
     object_q_start: wp.array2d[wp.int32],  # (N, K)
@@ -140,3 +142,30 @@ def begin_episodes(
     for k in range(object_q_start.shape[1]):
         q0 = object_q_start[w, k]
         last_object_pos[w, k] = wp.vec3(joint_q[q0 + 0], joint_q[q0 + 1], joint_q[q0 + 2])
+
+
+# --- host side ----------------------------------------------------------------------------
+def evaluate_task(
+    *, joint_q: wp.array, object_q_start: wp.array, object_active: wp.array, goals: wp.array, num_objects: wp.array,
+    tcp_pose: wp.array, success_distance: float, steps_per_object: int, steps_after_success: int, idle_steps: int,
+    idle_motion: float, fall_z: float, table_hit_z: float, episode_step: wp.array, success_steps: wp.array,
+    idle_count: wp.array, last_object_pos: wp.array, episode_counts: wp.array, reward: wp.array, success: wp.array,
+    terminated: wp.array, truncated: wp.array, done: wp.array, episode_length: wp.array, end_reason: wp.array,
+    count_finished: wp.array,
+):
+    """Reward, success and episode ends of every world after a control step (advances the episode counters)."""
+    wp.launch(evaluate_task_kernel, dim=reward.shape[0], device=reward.device, inputs=[
+        joint_q, object_q_start, object_active, goals, num_objects, tcp_pose, success_distance, steps_per_object,
+        steps_after_success, idle_steps, idle_motion, fall_z, table_hit_z,
+        episode_step, success_steps, idle_count, last_object_pos, episode_counts,
+    ], outputs=[reward, success, terminated, truncated, done, episode_length, end_reason, count_finished])
+
+
+def begin_episodes(
+    *, reset_mask: wp.array, joint_q: wp.array, object_q_start: wp.array, episode_step: wp.array,
+    success_steps: wp.array, idle_count: wp.array, last_object_pos: wp.array, episode_counts: wp.array,
+):
+    """Zero the episode counters of the worlds in ``reset_mask`` (their blocks' start positions recorded)."""
+    wp.launch(begin_episodes_kernel, dim=reset_mask.shape[0], device=reset_mask.device,
+              inputs=[reset_mask, joint_q, object_q_start],
+              outputs=[episode_step, success_steps, idle_count, last_object_pos, episode_counts])

@@ -20,9 +20,8 @@ import warp as wp
 
 import newton
 
+from .layout import NUM_ARMS, resting_height
 from .panda import PandaConfig, PandaIndices, add_panda
-
-NUM_ARMS = 2
 
 READY_Q = (0.0, -0.1289, 0.0, -2.5263, 0.0, 2.3974, -math.pi / 4, 0.04)
 """Ready pose: 7 arm angles [rad] and finger coordinate [m]. The TCP points down 0.22 m above
@@ -253,6 +252,6 @@ def resting_block_poses(config: SceneConfig, count: int, gap: float | None = Non
         sign = 1.0 if arm == 0 else -1.0
         poses[i, 0] = config.table_centre_x(arm, gap)
         poses[i, 1] = sign * (row - 0.5 * (config.max_objects // NUM_ARMS - 1)) * 0.08
-        poses[i, 2] = config.table_top + 0.5 * config.object_size[1] + 1e-3
+        poses[i, 2] = config.table_top + resting_height(config.object_size) + 1e-3
         poses[i, 6] = 1.0
     return poses

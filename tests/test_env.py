@@ -33,8 +33,8 @@ def test_returned_tensors_are_views_of_warp_buffers(env):
     pairs = [(obs.policy, env.obs_buf.policy), (obs.tokens, env.obs_buf.tokens), (obs.robot, env.obs_buf.robot),
              (obs.object_mask, env.obs_buf.mask), (obs.desired_goal, env.obs_buf.desired)]
     obs2, reward, terminated, truncated, info = env.step(torch.zeros(2, ACTION_DIM))
-    pairs += [(reward, env.reward), (terminated, env.terminated), (truncated, env.truncated),
-              (info["success"], env.success), (info["num_objects"], env.num_objects), (obs2.policy, env.obs_buf.policy)]
+    pairs += [(reward, env.outputs.reward), (terminated, env.outputs.terminated), (truncated, env.outputs.truncated),
+              (info["success"], env.outputs.success), (info["num_objects"], env.episode.num_objects), (obs2.policy, env.obs_buf.policy)]
     for tensor, array in pairs:
         assert tensor.data_ptr() == array.ptr
     assert obs2.policy.data_ptr() == obs.policy.data_ptr()  # the same buffer, written in place
@@ -62,7 +62,7 @@ def test_masked_reset_leaves_other_worlds_bit_identical(env):
 
 def _world_arrays(env) -> dict:
     b = env.obs_buf
-    return {"policy": b.policy, "tokens": b.tokens, "goals": env.goals, "episode_step": env.episode_step,
+    return {"policy": b.policy, "tokens": b.tokens, "goals": env.episode.goals, "episode_step": env.episode.episode_step,
             "table_gap": env.sim.table_gap, "base_offset": env.sim.base_offset, "joint_q": env.sim.state_0.joint_q}
 
 
@@ -70,17 +70,17 @@ def test_reward_and_success_match_numpy_from_body_poses(env):
     env.reset()
     idx = env.sim.scene.indices
     # World 0: move its goals onto the blocks' current positions (all within d_eps -> success).
-    goals = env.goals.numpy()
+    goals = env.episode.goals.numpy()
     body_q = env.sim.state_0.joint_q.numpy()
     starts = idx.object_q_start.numpy()
     for k in range(2):
         goals[0, k] = body_q[starts[0, k]:starts[0, k] + 3]
-    env.goals.assign(goals)
+    env.episode.goals.assign(goals)
     for _ in range(3):
         _, reward, _, _, info = env.step(torch.zeros(2, ACTION_DIM))
         body = env.sim.state_0.body_q.numpy()[idx.object_body.numpy()][..., :3]  # (N, K, 3) solver output
         active = env.sim.object_active.numpy().astype(bool)
-        far = (np.linalg.norm(body - env.goals.numpy(), axis=-1) > env.config.task.success_distance) & active
+        far = (np.linalg.norm(body - env.episode.goals.numpy(), axis=-1) > env.config.task.success_distance) & active
         expected = -far.sum(axis=1) / active.sum(axis=1)
         assert np.allclose(reward.numpy(), expected, atol=1e-6)
         assert np.array_equal(info["success"].numpy(), far.sum(axis=1) == 0)
@@ -113,11 +113,11 @@ def test_final_observation_is_the_state_each_world_ended_in(env):
     already shows the new episode. World 1 goes on, so its final and current observations agree."""
     env.reset()
     env.step(torch.rand(2, ACTION_DIM) * 2 - 1)
-    limit = env.config.task.steps_per_object * int(env.num_objects.numpy()[0])
-    steps = env.episode_step.numpy()
+    limit = env.config.task.steps_per_object * int(env.episode.num_objects.numpy()[0])
+    steps = env.episode.episode_step.numpy()
     steps[0] = limit - 1
-    env.episode_step.assign(steps)
-    goals_before = env.goals.numpy().copy()
+    env.episode.episode_step.assign(steps)
+    goals_before = env.episode.goals.numpy().copy()
     obs, _, terminated, truncated, info = env.step(torch.zeros(2, ACTION_DIM))
     assert truncated.tolist() == [True, False] and not terminated.any()
     assert info["episode_length"][0] == limit
@@ -135,7 +135,7 @@ def test_final_observation_is_the_state_each_world_ended_in(env):
     assert np.allclose(final.desired_goal[0].numpy()[active], (goals_before[0] - origin)[active], atol=1e-6)
     hands = body_q[idx.hand_body.numpy()[0]][:, :3] - origin
     assert np.abs(final.robot[0, :, 2].numpy() - (hands[:, 2] - 0.1034)).max() < 2e-3
-    new_goals = env.goals.numpy()[0] - origin
+    new_goals = env.episode.goals.numpy()[0] - origin
     assert np.allclose(obs.desired_goal[0].numpy()[active], new_goals[active], atol=1e-6)
     assert not np.allclose(obs.desired_goal[0].numpy(), final.desired_goal[0].numpy())
     assert info["table_gap"].data_ptr() == env.sim.table_gap.ptr
@@ -152,12 +152,12 @@ def test_a_world_gone_non_finite_restarts_alone(env):
     qd[idx.object_dof_start.numpy()[0, 0]] = np.inf
     env.sim.state_0.joint_q.assign(q)
     env.sim.state_0.joint_qd.assign(qd)
-    steps_before = env.episode_step.numpy().copy()
+    steps_before = env.episode.episode_step.numpy().copy()
     stats_before = env.curriculum_stats.numpy().copy()
     obs, reward, terminated, truncated, info = env.step(torch.zeros(2, ACTION_DIM))
     assert info["end_reason"].tolist() == [END_NONFINITE, END_NONE]
     assert truncated.tolist() == [True, False] and not terminated.any() and reward[0] == -1.0
-    assert env.episode_step.numpy().tolist() == [0, steps_before[1] + 1]
+    assert env.episode.episode_step.numpy().tolist() == [0, steps_before[1] + 1]
     assert np.array_equal(env.curriculum_stats.numpy(), stats_before)
     for _ in range(3):
         obs, _, _, truncated, info = env.step(torch.rand(2, ACTION_DIM) * 2 - 1)

@@ -1,6 +1,6 @@
-"""The mirror map M (bimanual_newton.mirror, kernels.mirror): involution, geometry, kernels, autograd.
+"""The mirror map M (bimanual_newton.mirror): involution, geometry, the observation kernel's sign rule, autograd.
 
-CPU only, no scene build: runs in seconds (plus one Warp compile of kernels/mirror.py).
+CPU only, no scene build: runs in seconds (plus one small Warp compile).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from bimanual_newton import mirror as M
 from bimanual_newton.spaces import (
     ACTION_DIM, GOAL_DIM, NUM_ARMS, OBJ_POS, OBJ_QUAT, OBJECT_DIM, ROBOT_DIM, TOKEN_DIM, policy_dim,
 )
-from kernels import mirror as km
+from kernels.observations import canonical_quat as canonical_quat_wp
 from scenes.scene import SceneConfig, arm_base_xform
 
 K = 5
@@ -123,43 +123,21 @@ def test_mirror_observation_consistent(gen):
         M.mirror_policy_obs(obs["policy"], K + 1)
 
 
-# ---- (b) Warp kernels == torch ----
-def test_kernels_match_torch(gen):
-    obs = random_obs(gen, n=16)
-    n = obs["robot"].shape[0]
-
-    def arr(t):
-        return wp.array(t.reshape(t.shape[0], -1).numpy(), dtype=wp.float32, device="cpu")
-
-    m = M.mirror_observation(obs)
-    outs = km.mirror_observation_arrays(arr(obs["robot"]), arr(obs["objects"]), arr(obs["desired_goal"]), arr(obs["achieved_goal"]))
-    for key, out in zip(("robot", "objects", "desired_goal", "achieved_goal"), outs):
-        np.testing.assert_array_equal(out.numpy(), m[key].reshape(n, -1).numpy(), err_msg=key)
-    np.testing.assert_array_equal(km.mirror_policy_array(arr(obs["policy"])).numpy(), m["policy"].numpy())
-    tokens = wp.array(obs["tokens"].contiguous().numpy(), dtype=wp.float32, device="cpu")
-    np.testing.assert_array_equal(km.mirror_token_array(tokens).numpy(), m["tokens"].numpy())
-    a = torch.rand(n, ACTION_DIM, generator=gen) * 2 - 1
-    a_wp = arr(a)
-    np.testing.assert_array_equal(km.mirror_action_array(a_wp).numpy(), M.mirror_actions(a).numpy())
-    km.mirror_action_array(a_wp, out=a_wp)  # in place
-    np.testing.assert_array_equal(a_wp.numpy(), M.mirror_actions(a).numpy())
-    p_wp = arr(obs["policy"])
-    km.mirror_policy_array(p_wp, out=p_wp)
-    km.mirror_policy_array(p_wp, out=p_wp)
-    np.testing.assert_array_equal(p_wp.numpy(), obs["policy"].numpy())
+# ---- (b) the observation kernel's sign rule == the learner's ----
+@wp.kernel
+def _canonical_quat_kernel(q: wp.array[wp.quat], out: wp.array[wp.quat]):
+    i = wp.tid()
+    out[i] = canonical_quat_wp(q[i])
 
 
-def test_kernel_quats_at_ties(gen):
-    """Every tie-break edge case through the Warp objects path (one slot per world), and back."""
-    q = M.canonical_quat(edge_quats())
-    objects = torch.cat((torch.randn(len(q), 3, generator=gen), q), dim=-1)
-    goals = wp.zeros((len(q), GOAL_DIM), dtype=wp.float32, device="cpu")
-    robot = wp.zeros((len(q), ROBOT_DIM), dtype=wp.float32, device="cpu")
-    obj = wp.array(objects.numpy(), dtype=wp.float32, device="cpu")
-    out = km.mirror_observation_arrays(robot, obj, goals, goals)[1]
-    np.testing.assert_array_equal(out.numpy(), M.mirror_objects(objects).numpy())
-    back = km.mirror_observation_arrays(robot, out, goals, goals)[1]
-    np.testing.assert_array_equal(back.numpy(), objects.numpy())
+def test_observation_kernel_canonical_quat_matches_torch(gen):
+    """Observed orientations use the same tie-breaks as M, so M(M(obs)) == obs on the env's buffers."""
+    q = torch.cat((edge_quats(), random_quats(64, gen)))
+    q = torch.cat((q, -q))
+    src = wp.array(q.numpy(), dtype=wp.quat, device="cpu")
+    out = wp.empty_like(src)
+    wp.launch(_canonical_quat_kernel, dim=len(q), inputs=[src], outputs=[out], device="cpu")
+    np.testing.assert_array_equal(out.numpy(), M.canonical_quat(q).numpy())
 
 
 # ---- (c) autograd ----

@@ -27,7 +27,7 @@ import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.mirror import mirror_actions, mirror_observation
-from bimanual_newton.mirror_scene import (
+from .mirror_scene import (
     half_turn, half_turn_quat, local_dof_starts, mirror_world, mirror_world_state, read_world_state,
     world_state_difference, write_world_state,
 )
@@ -146,12 +146,12 @@ def format_rows(rows) -> str:
 
 def goals_above_blocks(env, height: float = 0.12):
     """Goal of each block in play in world 0: ``height`` above where it lies (the lift passes it)."""
-    goals = env.goals.numpy()
+    goals = env.episode.goals.numpy()
     active = env.sim.object_active.numpy()[0] > 0
     q = env.sim.state_0.joint_q.numpy()
     starts = env.sim.scene.indices.object_q_start.numpy()[0]
     goals[0, active] = q[starts[active, None] + np.arange(3)] + np.array([0.0, 0.0, height], dtype=np.float32)
-    env.goals.assign(goals)
+    env.episode.goals.assign(goals)
 
 
 # ---- (a) the mirrored world -----------------------------------------------------------------
@@ -189,7 +189,7 @@ def test_same_joint_angles_give_half_turned_arms(env):
         assert err.max() < 1e-5, f"arm {arm} body orientations differ by {err.max()}"
     # The held TCP orientation written by the mirror is the env's own rule for the mirrored bases.
     want = down_targets(env.sim).numpy()[1]
-    got = env.tcp_target_rot.numpy()[1]
+    got = env.episode.tcp_target_rot.numpy()[1]
     assert np.minimum(np.abs(got - want).max(-1), np.abs(got + want).max(-1)).max() < 1e-5
 
 
@@ -236,7 +236,7 @@ def test_dynamics_are_equivariant_through_a_grasp(env):
     start = obs_dict(views)
     obs, rows = run_mirrored(env, start, 0, STEPS, torch.Generator().manual_seed(1))
     print("\nworld 1 vs M(world 0), max deviation per step:\n" + format_rows(rows))
-    assert env.episode_step.numpy().tolist() == [STEPS, STEPS], "an auto-reset happened"
+    assert env.episode.episode_step.numpy().tolist() == [STEPS, STEPS], "an auto-reset happened"
     active = obs["object_mask"][0] > 0
     rise = (obs["objects"][0, :, 2] - start["objects"][0, :, 2])[active]
     assert rise.max() > 0.05, f"the scripted grasp lifted nothing (rise {rise.tolist()})"

@@ -16,7 +16,9 @@ import warp as wp
 
 import kernels.curriculum as cur
 import kernels.reset as reset
-from bimanual_newton.config import CurriculumConfig, TaskConfig
+from bimanual_newton import episodes
+from bimanual_newton.config import CurriculumConfig, EnvConfig, TaskConfig
+from bimanual_newton.curriculum import curriculum_rules, initial_curriculum
 from scenes.panda import FLANGE_D, HAND_YAW, PANDA_DH, TCP_OFFSET
 from scenes.scene import READY_Q, SceneConfig, arm_base_xform, build_scene
 
@@ -25,7 +27,7 @@ from .test_panda import _pose_matrix, numpy_tcp
 N = 256
 SCENE = SceneConfig()
 K = SCENE.max_objects
-L, W, H = reset.block_extent(SCENE)  # 0.20 long (body x), 0.04 wide, 0.04 high
+L, W, H = episodes.block_extent(SCENE)  # 0.20 long (body x), 0.04 wide, 0.04 high
 REST_Z = SCENE.table_top + 0.5 * H
 
 
@@ -46,7 +48,6 @@ class Harness:
             tcp_in_link7=wp.transform(wp.vec3(0.0, 0.0, FLANGE_D + TCP_OFFSET),
                                       wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), HAND_YAW)),
         )
-        self.ready_q = wp.array(READY_Q, dtype=wp.float32, device=dev)
         self.episode_index = z(N, wp.int32)
         self.out = {name: z(shape, dtype) for name, shape, dtype in [
             ("goals", (N, K), wp.vec3), ("num_objects", N, wp.int32), ("num_handovers", N, wp.int32),
@@ -55,11 +56,17 @@ class Harness:
     def reset(self, curriculum=(0.1, 0.2, 1.0), task=None, seed=0, mask=None):
         dev = self.scene.model.device
         mask = wp.array(np.ones(N, np.int32) if mask is None else mask.astype(np.int32), dtype=wp.int32, device=dev)
+        sim, idx = self.sim, self.scene.indices
+        sampling = episodes.episode_sampling(EnvConfig(scene=SCENE, task=task or TaskConfig()),
+                                             park_position=sim.park_position, dh=self.ik.dh,
+                                             tcp_in_link7=self.ik.tcp_in_link7, device=dev)
         reset.sample_episodes(
             reset_mask=mask, seed=seed, episode_index=self.episode_index,
-            curriculum=wp.array(curriculum, dtype=wp.float32, device=dev), task=task or TaskConfig(),
-            curriculum_config=CurriculumConfig(), scene=SCENE, sim=self.sim, ik=self.ik, ready_q=self.ready_q,
-            **self.out,
+            curriculum=wp.array(curriculum, dtype=wp.float32, device=dev), sampling=sampling,
+            arm_q_start=idx.arm_q_start, arm_dof_start=idx.arm_dof_start, object_q_start=idx.object_q_start,
+            object_dof_start=idx.object_dof_start, table_gap=sim.table_gap, base_offset=sim.base_offset,
+            object_active=sim.object_active, joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd,
+            joint_target_q=sim.control.joint_target_q, **self.out,
         )
         return self.read()
 
@@ -229,7 +236,7 @@ def test_block_and_goal_geometry(harness, count):
                         assert not rectangles_overlap(pose[i, :2], yaw[i], pose[j, :2], yaw[j]), (w, i, j)
                     if g[i] == g[j]:  # goal blocks (long side across the gap) could rest at both
                         d = np.abs(goal[i, :2] - goal[j, :2])
-                        assert d[0] >= L - 1e-5 or d[1] >= W + reset.GOAL_MARGIN - 1e-5, (w, i, j, d)
+                        assert d[0] >= L - 1e-5 or d[1] >= W + episodes.GOAL_MARGIN - 1e-5, (w, i, j, d)
         q, qd, tq = r["joint_q"], r["joint_qd"], r["joint_target_q"]
         arm_q = q[idx.arm_q_start.numpy()[..., None] + np.arange(9)]
         assert np.allclose(arm_q, [*READY_Q, READY_Q[7]])
@@ -284,7 +291,9 @@ def test_clear_solver_warmstart():
 def _advance(curriculum, stats, config=None):
     c = wp.array(curriculum, dtype=wp.float32, device="cpu")
     s = wp.array(stats.astype(np.float32), dtype=wp.float32, device="cpu")
-    cur.advance_curriculum(config=config or CurriculumConfig(), stats=s, curriculum=c)
+    config = config or CurriculumConfig()
+    if config.mode == "success":  # the env launches the rules only in this mode
+        cur.advance_curriculum(rules=curriculum_rules(config), stats=s, curriculum=c)
     return c.numpy(), s.numpy()
 
 
@@ -296,7 +305,7 @@ def _stats(bins):
 
 
 def test_init_curriculum():
-    assert np.allclose(cur.init_curriculum(CurriculumConfig(), device="cpu").numpy(), [0.10, 0.2, 1.0])
+    assert np.allclose(initial_curriculum(CurriculumConfig(), device="cpu").numpy(), [0.10, 0.2, 1.0])
 
 
 @pytest.mark.parametrize("bins, expected_change", [

@@ -77,9 +77,9 @@ def test_step_types_shapes_views(vec_env):
     time_outs = extras["time_outs"]
     assert time_outs.shape == (NUM_ENVS,) and time_outs.dtype == torch.bool
     # Zero-copy views of the env's step outputs.
-    assert rewards.data_ptr() == env.reward.ptr and dones.data_ptr() == env.done.ptr
-    assert time_outs.data_ptr() == env.truncated.ptr
-    terminated = torch.from_numpy(env.terminated.numpy())
+    assert rewards.data_ptr() == env.outputs.reward.ptr and dones.data_ptr() == env.outputs.done.ptr
+    assert time_outs.data_ptr() == env.outputs.truncated.ptr
+    terminated = torch.from_numpy(env.outputs.terminated.numpy())
     assert torch.equal(dones.bool(), terminated | time_outs)
     check_nan(obs, rewards, dones)
     log = extras["log"]
@@ -94,12 +94,12 @@ def test_episode_length_buf_drives_the_time_limit(vec_env):
     env = vec_env.env
     stats_before = env.curriculum_stats.numpy().copy()
     vec_env.episode_length_buf = torch.full((NUM_ENVS,), EPISODE - 1, dtype=torch.int32)
-    assert vec_env.episode_length_buf.data_ptr() == env.episode_step.ptr
-    assert (env.episode_step.numpy() == EPISODE - 1).all()
-    assert (env.episode_counts.numpy() == 0).all()  # cut short: no evidence for the curricula
+    assert vec_env.episode_length_buf.data_ptr() == env.episode.episode_step.ptr
+    assert (env.episode.episode_step.numpy() == EPISODE - 1).all()
+    assert (env.episode.episode_counts.numpy() == 0).all()  # cut short: no evidence for the curricula
     _, _, dones, extras = vec_env.step(random_actions())
     assert np.array_equal(env.curriculum_stats.numpy(), stats_before)
-    assert (env.episode_counts.numpy() == 1).all()  # the new episodes count again
+    assert (env.episode.episode_counts.numpy() == 1).all()  # the new episodes count again
     # Step EPISODE of every world: the time limit truncates both (reward -1 or 0, never success-terminated
     # from a fresh random layout), and both restart at step 0.
     assert dones.tolist() == [1] * NUM_ENVS

@@ -43,10 +43,8 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 import warp as wp
 
-from scenes.scene import NUM_ARMS
+from scenes.layout import ARM_COORDS, NUM_ARMS
 
-ARM_COORDS = 9
-"""Coordinates (= dofs) per arm: 7 joints, then 2 fingers (``SceneIndices.arm_q_start``)."""
 HALF_TURN = np.array([-1.0, -1.0, 1.0], dtype=np.float32)
 """The half turn about z acting on a vector: ``(x, y, z) -> (-x, -y, z)``."""
 
@@ -97,6 +95,11 @@ COUNTERS = ("num_objects", "num_handovers", "episode_step", "success_steps", "id
 """Per-world env arrays that M leaves unchanged (counts, step outputs)."""
 
 
+def env_array(env, name: str):
+    """An episode-state or step-output array of the env by name."""
+    return getattr(env.episode, name) if hasattr(env.episode, name) else getattr(env.outputs, name)
+
+
 def _arm_rows(flat: np.ndarray, starts: np.ndarray) -> np.ndarray:
     return np.stack([flat[s:s + ARM_COORDS] for s in starts])
 
@@ -126,12 +129,12 @@ def read_world_state(env, w: int) -> WorldState:
         base_offset=sim.base_offset.numpy()[w].copy(), table_gap=float(sim.table_gap.numpy()[w]),
         object_q=q[oq[:, None] + np.arange(7)], object_qd=qd[od[:, None] + np.arange(6)],
         object_active=sim.object_active.numpy()[w].copy(),
-        goals=env.goals.numpy()[w].copy(), last_object_pos=env.last_object_pos.numpy()[w].copy(),
-        object_table=env.object_table.numpy()[w].copy(), goal_table=env.goal_table.numpy()[w].copy(),
-        tcp_target=env.tcp_target.numpy()[w].copy(), tcp_target_rot=env.tcp_target_rot.numpy()[w].copy(),
-        tcp_prev=env.tcp_prev.numpy()[w].copy(), tcp_vel=env.tcp_vel.numpy()[w].copy(),
-        actions=env.actions.numpy()[w].copy(),
-        counters={name: getattr(env, name).numpy()[w].copy() for name in COUNTERS},
+        goals=env.episode.goals.numpy()[w].copy(), last_object_pos=env.episode.last_object_pos.numpy()[w].copy(),
+        object_table=env.episode.object_table.numpy()[w].copy(), goal_table=env.episode.goal_table.numpy()[w].copy(),
+        tcp_target=env.episode.tcp_target.numpy()[w].copy(), tcp_target_rot=env.episode.tcp_target_rot.numpy()[w].copy(),
+        tcp_prev=env.episode.tcp_prev.numpy()[w].copy(), tcp_vel=env.episode.tcp_vel.numpy()[w].copy(),
+        actions=env.episode.actions.numpy()[w].copy(),
+        counters={name: env_array(env, name).numpy()[w].copy() for name in COUNTERS},
         warmstart=warmstart,
     )
 
@@ -218,9 +221,9 @@ def write_world_state(env, w: int, s: WorldState):
     _assign_rows(sim.object_active, w, s.object_active)
     for name in ("goals", "last_object_pos", "object_table", "goal_table", "tcp_target", "tcp_target_rot",
                  "tcp_prev", "tcp_vel", "actions"):
-        _assign_rows(getattr(env, name), w, getattr(s, name))
+        _assign_rows(env_array(env, name), w, getattr(s, name))
     for name, value in s.counters.items():
-        _assign_rows(getattr(env, name), w, value)
+        _assign_rows(env_array(env, name), w, value)
     cols, local = _warmstart_index(env, w)
     _assign_rows(sim.solver.mjw_data.qacc_warmstart, w,
                  _merge(sim.solver.mjw_data.qacc_warmstart.numpy()[w], cols, s.warmstart[local]))

@@ -1,0 +1,35 @@
+"""The curricula's configuration on the device: initial values and the advance rules."""
+
+from __future__ import annotations
+
+import warp as wp
+
+from kernels.curriculum import CURRICULUM_GAP, CURRICULUM_NAMES, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, CurriculumRules
+
+from .config import CurriculumConfig
+
+
+def initial_curriculum(config: CurriculumConfig, device=None) -> wp.array:
+    """(3,) float32 curriculum values at the start (slots ``kernels.curriculum.CURRICULUM_*``)."""
+    values = [0.0] * len(CURRICULUM_NAMES)
+    values[CURRICULUM_GAP] = config.gap_initial
+    values[CURRICULUM_OPPOSITE] = config.opposite_initial
+    values[CURRICULUM_OBJECTS] = config.objects_initial
+    return wp.array(values, dtype=wp.float32, device=device)
+
+
+def curriculum_rules(config: CurriculumConfig) -> CurriculumRules:
+    """The advance rules of ``config`` as the kernel's struct."""
+    r = CurriculumRules()
+    r.gap_step, r.gap_final, r.gap_threshold = config.gap_step, config.gap_final, config.gap_threshold
+    r.opposite_step, r.opposite_final = config.opposite_step, config.opposite_final
+    r.opposite_threshold = config.opposite_threshold
+    r.objects_step, r.objects_final = config.objects_step, config.objects_final
+    r.objects_threshold = config.objects_threshold
+    r.min_episodes = float(config.min_episodes)
+    return r
+
+
+def curriculum_dict(values) -> dict[str, float]:
+    """{slot name: value} of a (3,) sequence of curriculum values."""
+    return {name: float(values[i]) for i, name in enumerate(CURRICULUM_NAMES)}
