@@ -8,4 +8,4 @@ run() { echo "== $*"; python -m tools.bench_sim --device cuda --out "$OUT/bench_
 run --num-envs 1024,4096,8192 --steps 10 --repeats 5
 run --num-envs 4096 --steps 10 --repeats 5 --cone pyramidal --iterations 10
 run --num-envs 4096 --steps 10 --repeats 5 --iterations 10 --ls-iterations 10
-run --num-envs 4096 --steps 10 --repeats 5 --link-collisions
+run --num-envs 4096 --steps 10 --repeats 5 --link-collisions on

@@ -41,7 +41,7 @@ def test_bad_values_name_themselves(make, message):
 def test_benchmark_options_fill_sim_config():
     import argparse
 
-    from tools.bench_sim import add_sim_args, sim_config
+    from bimanual_newton.cli import add_sim_args, sim_config
 
     p = argparse.ArgumentParser()
     add_sim_args(p)

@@ -45,7 +45,7 @@ def test_masked_reset_leaves_other_worlds_bit_identical(env):
         env.step(torch.rand(2, ACTION_DIM) * 2 - 1)
     before = {name: arr.numpy().copy() for name, arr in _world_arrays(env).items()}
     mask = wp.array([1, 0], dtype=wp.int32, device=env.sim.device)
-    env._reset_worlds(mask, count_finished=False)
+    env._reset_worlds(mask)
     after = {name: arr.numpy() for name, arr in _world_arrays(env).items()}
     q_start = env.sim.scene.indices.arm_q_start.numpy()
     coords_per_world = env.sim.model.joint_coord_count // env.num_envs

@@ -15,7 +15,7 @@ import torch
 
 from bimanual_newton import make_env
 from bimanual_newton.env import Observation
-from bimanual_newton.expert import Phase, ScriptedExpert, _long_axis
+from bimanual_newton.expert import Phase, ScriptedExpert, long_axis
 from tools.demo import run_episodes, task_config
 
 NUM_WORLDS = 2
@@ -43,7 +43,7 @@ def test_long_axis_points_along_block_towards_plus_x():
     def yaw_quat(a):
         return torch.tensor([0.0, 0.0, math.sin(a / 2), math.cos(a / 2)])
 
-    axis = _long_axis(torch.stack([yaw_quat(0.3), yaw_quat(math.pi + 0.3), yaw_quat(-0.3)]))
+    axis = long_axis(torch.stack([yaw_quat(0.3), yaw_quat(math.pi + 0.3), yaw_quat(-0.3)]))
     expected = torch.tensor([[math.cos(0.3), math.sin(0.3), 0.0], [math.cos(0.3), math.sin(0.3), 0.0],
                              [math.cos(0.3), -math.sin(0.3), 0.0]])
     torch.testing.assert_close(axis, expected, atol=1e-6, rtol=0)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tools.export_usd import UsdRecorder
+from bimanual_newton.usd import UsdRecorder
 
 pxr = pytest.importorskip("pxr")
 from pxr import Usd, UsdGeom, UsdValidation  # noqa: E402

@@ -5,7 +5,7 @@ the scene's 8 slots all in play), times ``env.reset()``, then warms up and times
 ``--steps`` env steps (random actions in [-1, 1], drawn on the device before timing; on CUDA the env
 captures its whole step in one CUDA graph on its first step), each run followed by ``--steps`` steps
 of the bare physics of the same scene and state (``Simulation.step``: the substep loop alone, in its
-own CUDA graph), both timed by ``tools.bench_sim.time_steps``. Reports the medians: control steps/s
+own CUDA graph), both timed by ``bimanual_newton.timing.time_steps``. Reports the medians: control steps/s
 of both, the ratio env / physics, the time of one ``env.reset()``, and the env's own part: the
 step without its substeps (``EnvOwnStepper``, its own graph), timed last, as a share of the env step
 (target: under 10 %). The wall ratio also counts harder physics: the env's random targets keep the
@@ -34,17 +34,17 @@ import warp as wp
 
 from bimanual_newton import BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
 from scenes.scene import SceneConfig
-from tools.bench_sim import (
-    add_sim_args, add_timing_args, append_result, health_fields, health_line, kernel_profile, sim_config, time_steps,
-    world_counts,
+from bimanual_newton.cli import (
+    add_sim_args, add_timing_args, append_result, configure_warp, health_fields, health_line, sim_config, world_counts,
 )
+from bimanual_newton.timing import kernel_profile, time_steps
 
 ACTION_POOL = 16
 """Distinct random action batches cycled through while timing."""
 
 
 class EnvStepper:
-    """``env.step`` with pre-drawn random actions, shaped for ``bench_sim.time_steps`` (``.step()``, ``.device``)."""
+    """``env.step`` with pre-drawn random actions, shaped for ``timing.time_steps`` (``.step()``, ``.device``)."""
 
     def __init__(self, env: BimanualEnv, seed: int):
         self.env = env
@@ -182,6 +182,7 @@ def main(argv=None):
     p.add_argument("--profile", action="store_true", help="also print per-kernel GPU time (CUDA only)")
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args(argv)
+    configure_warp(args)
     args.device = resolve_device(args.device)
     max_objects = SceneConfig().max_objects
     if not 1 <= args.objects <= max_objects:

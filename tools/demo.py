@@ -11,7 +11,7 @@ in the episode, handovers the expert completed, goals too high to be met by a bl
 table, why it ended), then the success rate, the failures by end reason, the mean length of the
 successes and the solver's health (capacity overflows, worlds that hit an iteration limit, peak
 constraint rows and contacts).
-``--export-usd PATH`` records the rollout of ``--usd-worlds`` with ``tools.export_usd.UsdRecorder``
+``--export-usd PATH`` records the rollout of ``--usd-worlds`` with ``bimanual_newton.usd.UsdRecorder``
 (one frame per control step) and writes it when done.
 
 Success: every episode line says ``success 1``; a 1-block local episode takes ~25 control steps,
@@ -35,9 +35,10 @@ import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, make_env
 from bimanual_newton.expert import ExpertConfig, ScriptedExpert
+from bimanual_newton.cli import add_common_args, add_sim_args, configure_warp, sim_config
 from bimanual_newton.sim import SimConfig
 from kernels.task import END_REASONS
-from tools.bench_sim import add_sim_args, sim_config
+from scenes.layout import resting_height
 
 OPPOSITE = {"local": 0.0, "handover": 1.0, "mixed": CurriculumConfig().opposite_initial}
 """Opposite-goal probability of each ``--task``."""
@@ -62,7 +63,7 @@ class Episode:
 
 def high_goals(env, obs) -> torch.Tensor:
     """(N,) number of goals more than d_eps above the resting height."""
-    rest_z = 0.5 * env.config.scene.object_size[1]
+    rest_z = resting_height(env.config.scene.object_size)
     high = (obs.object_mask > 0.5) & (obs.desired_goal[..., 2] > rest_z + env.config.task.success_distance)
     return high.sum(-1).cpu()
 
@@ -121,7 +122,7 @@ def run_episodes(env, expert: ScriptedExpert, episodes: int, recorder=None) -> l
 
 def main(argv: list[str] | None = None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: CUDA when available)")
+    add_common_args(parser)
     parser.add_argument("--num-envs", type=int, default=2)
     parser.add_argument("--task", choices=sorted(OPPOSITE), default="handover")
     parser.add_argument("--objects", type=int, default=1, help="blocks per episode")
@@ -134,13 +135,14 @@ def main(argv: list[str] | None = None):
     parser.add_argument("--quiet", action="store_true", help="no line per episode")
     add_sim_args(parser)
     args = parser.parse_args(argv)
+    configure_warp(args)
 
     t0 = time.perf_counter()
     env = make_env(args.num_envs, args.device, task_config(args.task, args.objects, args.gap, args.seed, sim_config(args)))
     expert = ScriptedExpert(env, ExpertConfig(handover_first=args.handover_first))
     recorder = None
     if args.export_usd:
-        from tools.export_usd import UsdRecorder
+        from bimanual_newton.usd import UsdRecorder
 
         worlds = None if args.usd_worlds == "all" else [int(w) for w in args.usd_worlds.split(",")]
         recorder = UsdRecorder(env.sim.model, worlds=worlds, fps=1.0 / env.config.sim.control_dt)
