@@ -8,9 +8,11 @@ DH link frames; inertia about the centre of mass). Gripper values from the Frank
 Hand datasheet (0.73 kg, 0-0.04 m travel per finger, 70 N continuous force).
 
 Each link's body frame is its modified-DH frame, so joint ``i`` rotates about the
-local z axis of link ``i``. Collision geometry is primitive: capsules for the links
-(visual only unless ``PandaConfig.link_collisions``), a box for the hand, and box
-pads with high friction and torsional friction (MuJoCo condim 4) on the fingers.
+local z axis of link ``i``. Collision geometry is primitive: one capsule per link 1-7
+(``LINK_COLLIDERS``; with ``PandaConfig.link_collisions`` off the links carry the older
+visual-only capsules instead), a box for the hand, and box pads with high friction and
+torsional friction (MuJoCo condim 4) on the fingers. All shapes of one arm share a negative
+collision group: an arm collides with the other arm, the tables and the blocks, never itself.
 """
 
 from __future__ import annotations
@@ -97,9 +99,11 @@ class PandaConfig:
     """Sliding friction of the finger pads."""
     pad_torsional_friction: float = 0.02
     """Torsional friction of the finger pads [m]; stops a grasped block from spinning."""
-    link_collisions: bool = False
-    """Give links 2-7 collision capsules (hand and fingers always collide). Off by default:
-    the workspace clip keeps the links clear, and link contacts dominate solver cost."""
+    link_collisions: bool = True
+    """Links 1-7 collide (capsules ``LINK_COLLIDERS``) with the other arm, the tables and the
+    blocks; the hand and finger pads always do. Off: the links are visual only and the arms pass
+    through each other and the tables (the scene is then exactly the one before link collisions
+    existed: same shapes in the same order)."""
 
     def __post_init__(self):
         for name in ("finger_ke", "finger_kd", "finger_armature", "finger_force_limit", "pad_friction"):
@@ -150,7 +154,7 @@ def _inertia_matrix(ixx, ixy, ixz, iyy, iyz, izz) -> wp.mat33:
     return wp.mat33(ixx, ixy, ixz, ixy, iyy, iyz, ixz, iyz, izz)
 
 
-def _capsule_between(builder, body, p0, p1, radius, cfg, label):
+def _capsule_between(builder, body, p0, p1, radius, cfg, label, custom_attributes=None):
     """Capsule along the segment p0-p1 (link frame); a sphere-like capsule when they coincide."""
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     seg = p1 - p0
@@ -161,11 +165,48 @@ def _capsule_between(builder, body, p0, p1, radius, cfg, label):
     else:
         q = wp.quat_between_vectors(wp.vec3(0.0, 0.0, 1.0), wp.vec3(*(seg / length)))
     return builder.add_shape_capsule(
-        body, xform=wp.transform(centre, q), radius=radius, half_height=max(0.5 * length, 1e-3), cfg=cfg, label=label
+        body, xform=wp.transform(centre, q), radius=radius, half_height=max(0.5 * length, 1e-3), cfg=cfg, label=label,
+        custom_attributes=custom_attributes,
     )
 
 
-# Visual capsules per link: (start, end, radius) in the link frame. Ends are the next joint origins.
+# Collision capsules of links 1-7: (start, end, radius) in the link's modified-DH frame [m].
+# Approximations of the real Panda's housings, sized from Franka's published drawings (link
+# housings ~12 cm across at the shoulder and elbow, ~11 cm along the forearm, ~10 cm at the
+# wrist, ~9 cm at the flange), not from any mesh; each capsule follows a joint axis or the
+# segment between two joint axes, so it turns with the link the real housing belongs to.
+# Slightly generous rather than short: a capsule reaching into its neighbour of the same arm
+# costs nothing (an arm never collides with itself).
+LINK_COLLIDERS = (
+    # link 1: column of joint 1 from the base housing (0.14 m above the base) up to the
+    # shoulder, whose top is the capsule's upper cap (6 cm above the joint-2 axis).
+    ((0.0, 0.0, -0.19), (0.0, 0.0, 0.0), 0.06),
+    # link 2: shoulder knuckle (cap around the joint-2 axis) and the whole upper arm, coaxial
+    # with joint 3, to the elbow level (joint 3's origin, 0.316 m on).
+    ((0.0, 0.0, 0.0), (0.0, -0.316, 0.0), 0.06),
+    # link 3: elbow, from the top of the upper arm to the joint-4 axis 8.25 cm forward; the
+    # cap there is the joint-4 knuckle.
+    ((0.0, 0.0, 0.0), (0.0825, 0.0, 0.0), 0.06),
+    # link 4: from the joint-4 knuckle back to the forearm axis (8.25 cm behind it) and 10 cm
+    # along it, where link 5's housing begins.
+    ((0.0, 0.0, 0.0), (-0.0825, 0.10, 0.0), 0.06),
+    # link 5: forearm, coaxial with joint 5, from the elbow end (0.29 m before the wrist) to
+    # the joint-6 knuckle.
+    ((0.0, 0.0, -0.29), (0.0, 0.0, -0.07), 0.055),
+    # link 6: wrist knuckle around the joint-6 axis and its arm to the joint-7 axis 8.8 cm on.
+    ((0.0, 0.0, 0.0), (0.088, 0.0, 0.0), 0.05),
+    # link 7: flange housing, coaxial with joint 7, up to the flange face (0.107 m) where the
+    # hand mounts.
+    ((0.0, 0.0, 0.0), (0.0, 0.0, 0.062), 0.045),
+)
+
+LINK_CONTACT = {"mujoco:solref": wp.vec2(0.01, 1.0), "mujoco:solref_mode": 1}
+"""Link capsule contacts: MuJoCo solref time constant 0.01 s (2 substeps, critically damped, raw
+mode) instead of the default 0.02 s, which lets two arms meeting at their joint speed limits
+(~1.5 m/s closing) sink ~1 cm into each other before the contact stops them."""
+
+# Visual capsules per link (link 0 always; links 1-7 with link_collisions off): (start, end,
+# radius) in the link frame. Ends are the next joint origins.
 _LINK_CAPSULES = (
     ((0.0, 0.0, 0.05), (0.0, 0.0, 0.26), 0.065),
     ((0.0, 0.0, -0.12), (0.0, 0.0, 0.0), 0.065),
@@ -237,9 +278,13 @@ def add_panda(
             actuator_mode=newton.JointTargetMode.POSITION, target_q=joint_q[i],
             label=f"{prefix}/joint{i + 1}", custom_attributes={"mujoco:jnt_actgravcomp": True, **HARD_LIMITS},
         )
-        p0, p1, radius = _LINK_CAPSULES[i + 1]
-        cfg = link_cfg if (config.link_collisions and i >= 1) else visual
-        shapes.append(_capsule_between(builder, link, p0, p1, radius, cfg, f"{prefix}/link{i + 1}_geom"))
+        if config.link_collisions:
+            p0, p1, radius = LINK_COLLIDERS[i]
+            shapes.append(_capsule_between(builder, link, p0, p1, radius, link_cfg, f"{prefix}/link{i + 1}_geom",
+                                           custom_attributes=LINK_CONTACT))
+        else:
+            p0, p1, radius = _LINK_CAPSULES[i + 1]
+            shapes.append(_capsule_between(builder, link, p0, p1, radius, visual, f"{prefix}/link{i + 1}_geom"))
         bodies.append(link)
         joints.append(j)
         arm_joints.append(j)
