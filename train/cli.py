@@ -1,0 +1,129 @@
+"""``python -m train.sac``: flags and YAML into config dataclasses, then env, agent and runner.
+
+A YAML file (``--config``) has one optional section per config: ``train``, ``sac``, ``network``,
+``replay``, ``relabel``, ``env`` (:class:`bimanual_newton.EnvConfig`) and ``toy``
+(:class:`train.toy.ToyConfig`); unknown keys are rejected by name. Flags given on the command
+line override the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import torch
+
+from bimanual_newton.config import EnvConfig, _from_dict  # the project's one config loader
+
+from .networks import NetworkConfig
+from .relabel import RELABEL_MODES, RelabelConfig
+from .replay import ReplayBuffer, ReplayConfig
+from .runner import CHECKPOINT_NAME, Runner, TrainConfig
+from .sac import SAC, SACConfig
+from .symmetry import SYMMETRY_MODES
+
+SECTIONS = {"train": TrainConfig, "sac": SACConfig, "network": NetworkConfig, "replay": ReplayConfig,
+            "relabel": RelabelConfig}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m train.sac", description=__doc__.split("\n")[0] + " Symmetry-aware "
+                                "SAC with object-centric relabelling (Li et al., ICRA 2023).")
+    p.add_argument("--env", choices=("sim", "toy"), help="sim: the Newton env (default); toy: train.toy")
+    p.add_argument("--num-envs", type=int, help="parallel worlds (default 1024)")
+    p.add_argument("--device", help="cpu, cuda, cuda:N (default: CUDA when available)")
+    p.add_argument("--seed", type=int, help="seeds env episodes, network init and sampling (default 0)")
+    p.add_argument("--max-minutes", type=float, help="training wall-clock limit (0: none)")
+    p.add_argument("--max-iterations", type=int, help="iteration limit, counted over resumes (0: none)")
+    p.add_argument("--log-dir", help=f"TensorBoard scalars and {CHECKPOINT_NAME} (default runs/sac)")
+    p.add_argument("--resume", metavar="PATH", help="continue from a checkpoint (networks, optimisers, alpha, "
+                   "curriculum, RNG, counters; the replay refills)")
+    p.add_argument("--symmetry", choices=SYMMETRY_MODES, help="default both")
+    p.add_argument("--relabel", choices=RELABEL_MODES, help="default object")
+    p.add_argument("--config", metavar="YAML", help="sections train, sac, network, replay, relabel, env, toy")
+    p.add_argument("--batch-size", type=int, help="SAC batch (default 4096)")
+    p.add_argument("--updates-per-iteration", type=int, help="gradient updates per env step of all worlds")
+    p.add_argument("--capacity", type=int, help="replay transitions (default 4e6)")
+    p.add_argument("--log-every", type=int, help="iterations between progress lines")
+    p.add_argument("--checkpoint-minutes", type=float, help="minutes between checkpoints (default 10)")
+    p.add_argument("--compile", action="store_true", default=None, help="torch.compile the networks")
+    p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (CUDA)")
+    return p.parse_args(argv)
+
+
+def build_configs(args: argparse.Namespace) -> dict:
+    """Every config dataclass from YAML defaults plus flag overrides."""
+    data = {}
+    if args.config:
+        import yaml
+
+        with open(args.config) as f:
+            data = yaml.safe_load(f) or {}
+        unknown = sorted(set(data) - set(SECTIONS) - {"env", "toy"})
+        if unknown:
+            raise ValueError(f"unknown config sections {unknown}; known: {sorted(SECTIONS) + ['env', 'toy']}")
+    flags = {
+        "train": {"env": args.env, "num_envs": args.num_envs, "device": args.device, "seed": args.seed,
+                  "max_minutes": args.max_minutes, "max_iterations": args.max_iterations, "log_dir": args.log_dir,
+                  "symmetry": args.symmetry, "updates_per_iteration": args.updates_per_iteration,
+                  "log_every": args.log_every, "checkpoint_minutes": args.checkpoint_minutes},
+        "sac": {"batch_size": args.batch_size, "compile": args.compile, "bf16": args.bf16},
+        "replay": {"capacity": args.capacity},
+        "relabel": {"mode": args.relabel},
+    }
+    configs = {}
+    for name, cls in SECTIONS.items():
+        values = dict(data.get(name) or {})
+        values.update({k: v for k, v in flags.get(name, {}).items() if v is not None})
+        configs[name] = _from_dict(cls, values, cls.__name__)
+    seed = configs["train"].seed
+    if configs["train"].env == "sim":
+        configs["env"] = EnvConfig.from_dict({"seed": seed, **(data.get("env") or {})})
+    else:
+        from .toy import ToyConfig
+
+        configs["env"] = _from_dict(ToyConfig, {"seed": seed, **(data.get("toy") or {})}, "ToyConfig")
+    return configs
+
+
+def make_training_env(configs: dict, device: str):
+    train = configs["train"]
+    if train.env == "toy":
+        from .toy import ToyEnv
+
+        return ToyEnv(train.num_envs, device, configs["env"])
+    from bimanual_newton import make_env
+
+    return make_env(train.num_envs, device, configs["env"])
+
+
+def build_runner(configs: dict) -> Runner:
+    """Env, agent, replay and runner from configs; seeds torch first, so one seed is one run."""
+    train = configs["train"]
+    torch.manual_seed(train.seed)
+    if train.torch_threads > 0:
+        torch.set_num_threads(train.torch_threads)
+    device = train.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    env = make_training_env(configs, device)
+    device = env.torch_device
+    network = configs["network"]
+    agent = SAC(configs["sac"], network, train.symmetry, device,
+                env.config.task.success_distance if network.phasic else None)
+    replay = ReplayBuffer(configs["replay"], env.num_envs, env.max_objects, device)
+    return Runner(env, agent, replay, train, configs["relabel"], configs)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    configs = build_configs(args)
+    runner = build_runner(configs)
+    if args.resume:
+        runner.load(args.resume)
+        print(f"resumed {args.resume} at iteration {runner.iteration}, {runner.env_steps:,} env steps", flush=True)
+    runner.run()
+    print(f"checkpoint {runner.save()} at iteration {runner.iteration}", flush=True)
+    return runner
+
+
+if __name__ == "__main__":
+    main()

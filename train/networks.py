@@ -1,0 +1,178 @@
+"""Object-centric Transformer actor and critic (Li et al., ICRA 2023, Sec. IV-B).
+
+One token per object slot, ``[robot (14), object pose (7), goal (3)]`` (``spaces``); the critic's
+tokens also carry the action. A linear input layer with ReLU, a stack of pre-LayerNorm
+self-attention blocks whose keys are the active slots only (``object_mask``), then a pooling
+over active slots only (max for the actor, mean for the critic) and an MLP head. Inactive
+slots therefore change no output, and permuting active slots changes none either.
+
+The optional *phasic* mask (the paper's Table I baseline) hides the handover objects (goal on
+the other table) from attention and pooling until every local object is at its goal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from bimanual_newton import spaces
+from bimanual_newton.reward import far_objects
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Sizes of the actor and critic (defaults: TASK.md, reference code)."""
+
+    width: int = 256
+    """Token width after the input layer and in every attention block."""
+    heads: int = 4
+    layers: int = 3
+    """Self-attention blocks."""
+    feedforward: int = 512
+    """Hidden width of each block's feed-forward layer."""
+    head_hidden: int = 256
+    """Hidden width of the MLP after pooling."""
+    log_std_range: tuple[float, float] = (-5.0, 2.0)
+    """Clamp of the actor's log standard deviation."""
+    phasic: bool = False
+    """Hide handover objects until the local ones are at their goals (Table I 'phasic' baseline)."""
+
+    def __post_init__(self):
+        for name in ("width", "heads", "layers", "feedforward", "head_hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.width % self.heads:
+            raise ValueError(f"NetworkConfig.width ({self.width}) must be a multiple of heads ({self.heads})")
+        lo, hi = self.log_std_range
+        if not lo < hi:
+            raise ValueError(f"NetworkConfig.log_std_range must be (low, high) with low < high, got {(lo, hi)}")
+
+
+def phasic_mask(tokens: torch.Tensor, mask: torch.Tensor, success_distance: float) -> torch.Tensor:
+    """(N, K) mask keeping handover slots only once every local slot's object is at its goal.
+
+    A slot is a handover when its object and goal lie on different tables (x of opposite sign).
+    """
+    pos, goal = tokens[..., spaces.TOKEN_OBJECT][..., spaces.OBJ_POS], tokens[..., spaces.TOKEN_GOAL]
+    handover = (torch.sign(pos[..., 0]) != torch.sign(goal[..., 0])) & (mask > 0.5)
+    local_far = far_objects(pos, goal, mask * (~handover).float(), success_distance)
+    locals_done = ~local_far.any(-1, keepdim=True)
+    return mask * torch.where(handover & ~locals_done, 0.0, 1.0)
+
+
+class MaskedSelfAttention(nn.Module):
+    """Multi-head self-attention whose keys are restricted to active slots."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(width, 3 * width)
+        self.out = nn.Linear(width, width)
+
+    def forward(self, x: torch.Tensor, attend: torch.Tensor) -> torch.Tensor:
+        """x (N, K, W); attend (N, K) bool, True for keys that may be attended to."""
+        n, k, w = x.shape
+        q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, key, v, attn_mask=attend[:, None, None, :])
+        return self.out(y.transpose(1, 2).reshape(n, k, w))
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm Transformer block: x + attn(LN x), then x + FF(LN x)."""
+
+    def __init__(self, width: int, heads: int, feedforward: int):
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.attn = MaskedSelfAttention(width, heads)
+        self.ff = nn.Sequential(nn.Linear(width, feedforward), nn.ReLU(), nn.Linear(feedforward, width))
+
+    def forward(self, x: torch.Tensor, attend: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), attend)
+        return x + self.ff(self.norm2(x))
+
+
+class TokenEncoder(nn.Module):
+    """Tokens (N, K, D) -> pooled features (N, W) over active slots ("max" or "mean")."""
+
+    def __init__(self, in_dim: int, config: NetworkConfig, pool: str, success_distance: float | None = None):
+        super().__init__()
+        if pool not in ("max", "mean"):
+            raise ValueError(f"pool must be 'max' or 'mean', got {pool!r}")
+        if config.phasic and success_distance is None:
+            raise ValueError("NetworkConfig.phasic needs the task's success_distance")
+        self.pool, self.phasic, self.success_distance = pool, config.phasic, success_distance
+        self.embed = nn.Sequential(nn.Linear(in_dim, config.width), nn.ReLU())
+        self.blocks = nn.ModuleList(Block(config.width, config.heads, config.feedforward) for _ in range(config.layers))
+        self.norm = nn.LayerNorm(config.width)
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        if self.phasic:
+            mask = phasic_mask(tokens[..., : spaces.TOKEN_DIM], mask, self.success_distance)
+        active = mask > 0.5
+        # A world with no active slot (never made by the env) attends everywhere instead of NaN.
+        attend = active | ~active.any(-1, keepdim=True)
+        x = self.embed(tokens)
+        for block in self.blocks:
+            x = block(x, attend)
+        x = self.norm(x)
+        keep = attend.unsqueeze(-1)
+        if self.pool == "max":
+            return x.masked_fill(~keep, float("-inf")).amax(1)
+        return (x * keep).sum(1) / keep.sum(1).clamp(min=1)
+
+
+class Actor(nn.Module):
+    """Tanh-Gaussian policy over ``action_dim`` actions (8 for both arms, 4 for the shared arm actor)."""
+
+    def __init__(self, config: NetworkConfig, action_dim: int, success_distance: float | None = None):
+        super().__init__()
+        self.action_dim, self.log_std_range = action_dim, config.log_std_range
+        self.encoder = TokenEncoder(spaces.TOKEN_DIM, config, "max", success_distance)
+        self.head = nn.Sequential(nn.Linear(config.width, config.head_hidden), nn.ReLU(),
+                                  nn.Linear(config.head_hidden, 2 * action_dim))
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns the pre-tanh mean and log std, each (N, action_dim)."""
+        mean, log_std = self.head(self.encoder(tokens, mask)).chunk(2, dim=-1)
+        return mean, log_std.clamp(*self.log_std_range)
+
+
+def tanh_gaussian(mean: torch.Tensor, log_std: torch.Tensor, deterministic: bool = False,
+                  generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Action tanh(u), u ~ N(mean, exp(log_std)) (or u = mean), and log pi(action) summed over dims (N,)."""
+    if deterministic:
+        u = mean
+    else:
+        u = mean + log_std.exp() * torch.randn(mean.shape, device=mean.device, dtype=mean.dtype, generator=generator)
+    gauss = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * torch.log(torch.tensor(2 * torch.pi))
+    # log(1 - tanh(u)^2) written stably: 2 (log 2 - u - softplus(-2u)).
+    correction = 2.0 * (torch.log(torch.tensor(2.0)) - u - F.softplus(-2.0 * u))
+    return torch.tanh(u), (gauss - correction).sum(-1)
+
+
+class QNetwork(nn.Module):
+    """Q(s, a, g): tokens with the action appended to every slot, mean-pooled, scalar out (N,)."""
+
+    def __init__(self, config: NetworkConfig, success_distance: float | None = None):
+        super().__init__()
+        self.encoder = TokenEncoder(spaces.TOKEN_DIM + spaces.ACTION_DIM, config, "mean", success_distance)
+        self.head = nn.Sequential(nn.Linear(config.width, config.head_hidden), nn.ReLU(),
+                                  nn.Linear(config.head_hidden, 1))
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = torch.cat((tokens, action.unsqueeze(1).expand(-1, tokens.shape[1], -1)), -1)
+        return self.head(self.encoder(x, mask)).squeeze(-1)
+
+
+class TwinQ(nn.Module):
+    """Two independent Q networks (clipped double Q)."""
+
+    def __init__(self, config: NetworkConfig, success_distance: float | None = None):
+        super().__init__()
+        self.q1, self.q2 = QNetwork(config, success_distance), QNetwork(config, success_distance)
+
+    def forward(self, tokens, mask, action) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.q1(tokens, mask, action), self.q2(tokens, mask, action)

@@ -1,0 +1,37 @@
+"""Trained policy as a plain callable: ``load_policy(checkpoint, device)(obs) -> actions (N, 8)``.
+
+Deterministic (the tanh of the Gaussian mean), gradient-free, and independent of the trainer:
+it rebuilds the actor from the configs stored in the checkpoint, so it works on a freshly made
+env (or the toy env) with the same number of object slots.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from bimanual_newton.config import _from_dict
+from bimanual_newton.env import Observation
+
+from .networks import NetworkConfig
+from .symmetry import Policy
+
+
+def load_policy(checkpoint: str, device: str | torch.device = "cpu") -> Callable[[Observation], torch.Tensor]:
+    """The checkpoint's actor as ``policy(obs) -> (N, 8)`` actions in [-1, 1]."""
+    state = torch.load(checkpoint, map_location=device, weights_only=False)
+    configs = state["configs"]
+    network = _from_dict(NetworkConfig, configs["network"], "NetworkConfig")
+    symmetry = configs["train"]["symmetry"]
+    success_distance = configs["env"]["task"]["success_distance"] if network.phasic else None
+    policy = Policy(network, symmetry in ("actor", "both"), success_distance).to(device)
+    policy.load_state_dict(state["agent"]["policy"])
+    policy.eval()
+
+    @torch.no_grad()
+    def act(obs: Observation) -> torch.Tensor:
+        return policy(obs.tokens.to(device), obs.object_mask.to(device), deterministic=True)[0]
+
+    act.policy = policy
+    return act

@@ -1,0 +1,92 @@
+"""Hindsight goal relabelling on the device (Li et al., ICRA 2023, Sec. IV-C).
+
+For a fraction of a batch (0.8), the goals of a transition are replaced and its reward is
+recomputed with the env's own rule (:func:`bimanual_newton.reward.compute_reward`):
+
+- ``future`` (HER): every goal = the object's achieved position after a later step t' >= t of
+  the same episode (``ReplayBuffer.future_rows``);
+- ``object`` (object-centric): only objects that moved between t and t' (> ``moved_distance``)
+  get that hindsight goal; an object that did not move gets a fresh goal from the goal sampler
+  (:func:`bimanual_newton.reward.sample_goals`, a uniformly chosen table), so the critic is not
+  taught that leaving a block where it lies achieves it;
+- ``none``: the batch is left as stored.
+
+A relabelled transition is never terminal: the env terminates only after its own goals were
+held; under a new goal the sparse reward is 0 at the goal and bootstrapping stays unbiased.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+from bimanual_newton import spaces
+from bimanual_newton.config import TaskConfig
+from bimanual_newton.reward import compute_reward, sample_goals
+from scenes.scene import SceneConfig
+
+from .replay import Batch, ReplayBuffer
+
+RELABEL_MODES = ("object", "future", "none")
+
+
+@dataclass(frozen=True)
+class RelabelConfig:
+    mode: str = "object"
+    """object (the paper's), future (HER) or none."""
+    fraction: float = 0.8
+    """Share of each batch that gets hindsight goals."""
+    moved_distance: float = 0.002
+    """An object moved between t and t' when it travelled farther than this [m]."""
+
+    def __post_init__(self):
+        if self.mode not in RELABEL_MODES:
+            raise ValueError(f"RelabelConfig.mode must be one of {RELABEL_MODES}, got {self.mode!r}")
+        if not 0.0 <= self.fraction <= 1.0:
+            raise ValueError(f"RelabelConfig.fraction must be in [0, 1], got {self.fraction}")
+        if self.moved_distance < 0.0:
+            raise ValueError(f"RelabelConfig.moved_distance must be >= 0, got {self.moved_distance}")
+
+
+def object_positions(tokens: torch.Tensor) -> torch.Tensor:
+    """(..., K, 3) object positions (achieved goals) inside tokens (..., K, 24)."""
+    return tokens[..., spaces.TOKEN_OBJECT][..., spaces.OBJ_POS]
+
+
+def with_goals(tokens: torch.Tensor, goals: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Tokens with their goal part replaced by ``goals`` (..., K, 3); inactive slots stay zero."""
+    out = tokens.clone()
+    out[..., spaces.TOKEN_GOAL] = goals * mask.unsqueeze(-1)
+    return out
+
+
+def hindsight_goals(batch: Batch, replay: ReplayBuffer, config: RelabelConfig, task: TaskConfig,
+                    scene: SceneConfig, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(B, K, 3) relabelled goals for every transition of ``batch`` (``config.mode`` future or object)."""
+    future = replay.future_rows(batch.row, batch.world, generator)
+    achieved = object_positions(replay.next_tokens[future, batch.world])
+    if config.mode == "future":
+        return achieved
+    moved = torch.linalg.vector_norm(achieved - object_positions(batch.tokens), dim=-1) > config.moved_distance
+    table = torch.randint(0, 2, moved.shape, device=moved.device, generator=generator)
+    fresh = sample_goals(table, batch.gap, task, scene, generator=generator)
+    return torch.where(moved.unsqueeze(-1), achieved, fresh)
+
+
+def relabel(batch: Batch, replay: ReplayBuffer, config: RelabelConfig, task: TaskConfig, scene: SceneConfig,
+            generator: torch.Generator | None = None) -> Batch:
+    """The batch with ``config.fraction`` of it relabelled, rewards recomputed (new Batch)."""
+    if config.mode == "none" or config.fraction == 0.0:
+        return batch
+    goals = hindsight_goals(batch, replay, config, task, scene, generator)
+    chosen = torch.rand(batch.reward.shape, device=batch.reward.device, generator=generator) < config.fraction
+    goals = torch.where(chosen[:, None, None], goals, batch.tokens[..., spaces.TOKEN_GOAL])
+    reward, _ = compute_reward(object_positions(batch.next_tokens), goals, batch.mask, task)
+    return replace(
+        batch,
+        tokens=with_goals(batch.tokens, goals, batch.mask),
+        next_tokens=with_goals(batch.next_tokens, goals, batch.mask),
+        reward=torch.where(chosen, reward, batch.reward),
+        terminated=torch.where(chosen, torch.zeros_like(batch.terminated), batch.terminated),
+    )

@@ -1,0 +1,151 @@
+"""Replay ring on the device, laid out (rows, worlds), that knows each transition's episode.
+
+Row ``r`` holds the transitions of one collection step, one column per world, so a world's
+episode is a run of consecutive rows (wrapping). For every transition the ring keeps its step
+``t`` within the episode and the episode's slot ``e = episode count mod rows``; per (world, slot)
+it keeps the last stored step of that episode. A "future" step of a transition at row ``r`` is
+then row ``r + (t' - t)`` with ``t <= t' <= last``, always inside the same episode: the next
+episode of that world starts after ``last``, and a slot is reused only ``rows`` episodes later,
+when every row of the old episode has been overwritten. No host sync: every index is a tensor.
+
+Terminated and truncated are kept apart (SAC bootstraps through truncation). A transition whose
+end reason is "non-finite state" is written but flagged invalid: it is never sampled, neither as
+a transition nor as a future step (its episode's last step stays the one before it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from bimanual_newton import spaces
+from kernels.task import END_REASONS
+
+END_NONFINITE = END_REASONS.index("non-finite state")
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    capacity: int = 4_000_000
+    """Transitions kept (rounded down to whole collection steps of all worlds)."""
+    max_rows: int = 10_000
+    """At most this many collection steps are kept (bounds memory when there are few worlds)."""
+    redraws: int = 8
+    """Times an invalid sampled index is redrawn (invalid ones are rare: non-finite worlds)."""
+
+    def __post_init__(self):
+        if self.capacity < 1 or self.max_rows < 2 or self.redraws < 0:
+            raise ValueError(f"ReplayConfig.capacity >= 1, max_rows >= 2 and redraws >= 0, got "
+                             f"{self.capacity}, {self.max_rows}, {self.redraws}")
+
+
+@dataclass
+class Batch:
+    """Sampled transitions; B = batch size, K = object slots."""
+
+    tokens: torch.Tensor  # (B, K, 24) observation s with goal g
+    next_tokens: torch.Tensor  # (B, K, 24) s' (the final observation of a finished world)
+    mask: torch.Tensor  # (B, K) active slots (the same in s and s')
+    action: torch.Tensor  # (B, 8)
+    reward: torch.Tensor  # (B,)
+    terminated: torch.Tensor  # (B,) float 1.0: s' is terminal (no bootstrap)
+    truncated: torch.Tensor  # (B,) float 1.0: the episode was cut off after s' (bootstrap)
+    gap: torch.Tensor  # (B,) table gap of the episode [m]
+    row: torch.Tensor  # (B,) long, where it came from
+    world: torch.Tensor  # (B,) long
+
+
+class ReplayBuffer:
+    def __init__(self, config: ReplayConfig, num_envs: int, max_objects: int, device):
+        self.config, self.num_envs, self.device = config, num_envs, torch.device(device)
+        self.rows = rows = max(2, min(config.capacity // num_envs, config.max_rows))
+        n, k, dev = num_envs, max_objects, self.device
+        z = lambda *shape, dtype=torch.float32: torch.zeros(*shape, dtype=dtype, device=dev)  # noqa: E731
+        self.tokens = z(rows, n, k, spaces.TOKEN_DIM)
+        self.next_tokens = z(rows, n, k, spaces.TOKEN_DIM)
+        self.mask = z(rows, n, k)
+        self.action = z(rows, n, spaces.ACTION_DIM)
+        self.reward = z(rows, n)
+        self.terminated = z(rows, n, dtype=torch.bool)
+        self.truncated = z(rows, n, dtype=torch.bool)
+        self.valid = z(rows, n, dtype=torch.bool)
+        self.gap = z(rows, n)
+        self.step = z(rows, n, dtype=torch.long)  # t within the episode
+        self.slot = z(rows, n, dtype=torch.long)  # episode count mod rows
+        self.last_step = torch.full((n, rows), -1, dtype=torch.long, device=dev)  # per (world, slot)
+        self._t = z(n, dtype=torch.long)  # step of the running episode, per world
+        self._episodes = z(n, dtype=torch.long)  # episodes begun, per world
+        self._worlds = torch.arange(n, device=dev)
+        self.head = 0  # next row to write (host int: advanced once per add, no sync)
+        self.added = 0  # rows written so far
+
+    @property
+    def filled(self) -> int:
+        return min(self.added, self.rows)
+
+    def __len__(self) -> int:
+        return self.filled * self.num_envs
+
+    def add(self, tokens, mask, action, reward, next_tokens, terminated, truncated, end_reason, gap):
+        """Store one collection step of every world (copies; the env's views may be overwritten).
+
+        Args: tokens/next_tokens (N, K, 24), mask (N, K), action (N, 8), reward (N,),
+        terminated/truncated (N,) bool, end_reason (N,) int (``kernels.task.END_REASONS``), gap (N,) [m].
+        """
+        r = self.head
+        valid = end_reason != END_NONFINITE
+        self.tokens[r] = tokens
+        self.next_tokens[r] = next_tokens
+        self.mask[r] = mask
+        self.action[r] = action
+        self.reward[r] = reward
+        self.terminated[r] = terminated
+        self.truncated[r] = truncated
+        self.valid[r] = valid
+        self.gap[r] = gap
+        slot = self._episodes % self.rows
+        self.step[r] = self._t
+        self.slot[r] = slot
+        # Last valid step of the running episode; a new episode's slot starts afresh at t = 0.
+        previous = torch.where(self._t == 0, torch.full_like(self._t, -1), self.last_step[self._worlds, slot])
+        self.last_step[self._worlds, slot] = torch.where(valid, self._t, previous)
+        done = terminated | truncated | ~valid
+        self._t = torch.where(done, torch.zeros_like(self._t), self._t + 1)
+        self._episodes = self._episodes + done.long()
+        self.head = (r + 1) % self.rows
+        self.added += 1
+
+    def sample_indices(self, batch_size: int, generator: torch.Generator | None = None):
+        """(row, world) of ``batch_size`` valid transitions, uniform over the filled rows."""
+        if self.added == 0:
+            raise RuntimeError("ReplayBuffer.sample on an empty buffer")
+        draw = lambda: (torch.randint(0, self.filled, (batch_size,), device=self.device, generator=generator),  # noqa: E731
+                        torch.randint(0, self.num_envs, (batch_size,), device=self.device, generator=generator))
+        row, world = draw()
+        for _ in range(self.config.redraws):
+            new_row, new_world = draw()
+            bad = ~self.valid[row, world]
+            row, world = torch.where(bad, new_row, row), torch.where(bad, new_world, world)
+        return row, world
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        row, world = self.sample_indices(batch_size, generator)
+        return self.gather(row, world)
+
+    def gather(self, row: torch.Tensor, world: torch.Tensor) -> Batch:
+        return Batch(tokens=self.tokens[row, world], next_tokens=self.next_tokens[row, world],
+                     mask=self.mask[row, world], action=self.action[row, world], reward=self.reward[row, world],
+                     terminated=self.terminated[row, world].float(), truncated=self.truncated[row, world].float(),
+                     gap=self.gap[row, world], row=row, world=world)
+
+    def future_rows(self, row: torch.Tensor, world: torch.Tensor, generator: torch.Generator | None = None):
+        """A row of a uniformly drawn step t' in [t, last] of the same episode, for each (row, world)."""
+        t = self.step[row, world]
+        last = self.last_step[world, self.slot[row, world]].clamp(min=t)
+        u = torch.rand(row.shape, device=self.device, generator=generator)
+        offset = (u * (last - t + 1).float()).long().clamp(max=last - t)
+        return (row + offset) % self.rows
+
+    def state_dict(self) -> dict:
+        return {"rows": self.rows, "num_envs": self.num_envs}

@@ -1,0 +1,231 @@
+"""The training loop: collect, store, relabel, update, log, checkpoint (rsl_rl-style runner).
+
+Each iteration runs ``steps_per_iteration`` env steps of every world with the stochastic policy
+(uniform random actions until the first update) and then ``updates_per_iteration`` SAC updates
+on relabelled batches. Nothing syncs with the host inside an iteration: losses stay tensors and
+are read every ``log_every`` iterations, with the success statistics and the curriculum.
+
+Checkpoints (``checkpoint.pt`` in the log dir, written to a temporary file then ``os.replace``d)
+hold the networks, optimisers, α, the env's curriculum and its statistics, the RNG states and
+the counters; the replay buffer is not saved: a resumed run refills it (``warmup_steps``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import time
+from dataclasses import dataclass
+
+import torch
+
+from .relabel import RelabelConfig, relabel
+from .replay import ReplayBuffer
+from .sac import SAC
+
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The run: env, scale, limits, logging."""
+
+    env: str = "sim"
+    """sim (the Newton env) or toy (train.toy, pure torch)."""
+    num_envs: int = 1024
+    device: str | None = None
+    """cpu, cuda, cuda:N; None: CUDA when available."""
+    seed: int = 0
+    symmetry: str = "both"
+    """none, actor (shared actor, Eq. 4), critic (symmetric critic, Eq. 3) or both."""
+    max_minutes: float = 0.0
+    """Stop after this much training wall-clock (0: no limit)."""
+    max_iterations: int = 0
+    """Stop at this iteration count, counted over resumes (0: no limit)."""
+    log_dir: str = "runs/sac"
+    steps_per_iteration: int = 1
+    """Env steps of every world per iteration."""
+    updates_per_iteration: int = 1
+    """Gradient updates per iteration (update-to-data ratio = this * batch / (steps * num_envs))."""
+    warmup_steps: int = 10
+    """Env steps stored before the first update (also after a resume: the replay starts empty)."""
+    log_every: int = 50
+    """Iterations between host reads: progress line, TensorBoard scalars."""
+    checkpoint_minutes: float = 10.0
+    torch_threads: int = 1
+    """CPU threads for torch ops (1: no spin-waiting on a shared CPU; 0: torch's default)."""
+    cuda_graph: bool = False
+    """Capture the update in a CUDA graph (not implemented yet; GPU tuning)."""
+
+    def __post_init__(self):
+        if self.env not in ("sim", "toy"):
+            raise ValueError(f"TrainConfig.env must be 'sim' or 'toy', got {self.env!r}")
+        for name in ("num_envs", "steps_per_iteration", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("max_minutes", "max_iterations", "updates_per_iteration", "warmup_steps", "checkpoint_minutes",
+                     "torch_threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.cuda_graph:
+            raise NotImplementedError("TrainConfig.cuda_graph: CUDA-graph capture of the update is not implemented yet")
+
+
+def as_tensor(x) -> torch.Tensor:
+    """A torch view of a Warp array (the sim env) or the tensor itself (the toy env)."""
+    if isinstance(x, torch.Tensor):
+        return x
+    import warp as wp
+
+    return wp.to_torch(x)
+
+
+class Runner:
+    """Owns the loop; ``run()`` trains until a limit, SIGINT or SIGTERM, then checkpoints."""
+
+    def __init__(self, env, agent: SAC, replay: ReplayBuffer, train: TrainConfig, relabel_config: RelabelConfig,
+                 configs: dict | None = None):
+        self.env, self.agent, self.replay, self.train, self.relabel_config = env, agent, replay, train, relabel_config
+        self.configs = configs or {}
+        self.task, self.scene = env.config.task, env.config.scene
+        self.device = agent.device
+        self.generator = torch.Generator(device=self.device).manual_seed(train.seed + 1)
+        self.iteration = self.env_steps = 0
+        self.train_seconds = 0.0
+        self.first_losses: dict[str, float] | None = None
+        self._stop = False
+        self._writer = None
+
+    # --- loop -----------------------------------------------------------------------
+    def collect(self, obs):
+        """One env step of every world with the current policy; stores the transitions."""
+        tokens, mask = obs.tokens.clone(), obs.object_mask.clone()
+        if self.agent.updates == 0:
+            action = 2.0 * torch.rand(tokens.shape[0], self.env.num_actions, device=self.device, generator=self.generator) - 1.0
+        else:
+            action = self.agent.act(tokens, mask)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        done = (terminated | truncated).view(-1, 1, 1)
+        next_tokens = torch.where(done, info["final_observation"].tokens, obs.tokens)
+        self.replay.add(tokens, mask, action, reward, next_tokens, terminated, truncated, info["end_reason"],
+                        info["table_gap"])
+        self.env_steps += tokens.shape[0]
+        return obs
+
+    def update(self) -> dict[str, torch.Tensor]:
+        batch = self.replay.sample(self.agent.config.batch_size, self.generator)
+        batch = relabel(batch, self.replay, self.relabel_config, self.task, self.scene, self.generator)
+        return self.agent.update(batch)
+
+    def run(self) -> dict:
+        """Train; returns the last logged scalars."""
+        cfg = self.train
+        os.makedirs(cfg.log_dir, exist_ok=True)
+        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        obs = self.env.reset()
+        start = last_log = last_ckpt = time.perf_counter()
+        base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
+        losses, scalars = {}, {}
+        try:
+            while not self._stop and not self._limit_reached(base_seconds + time.perf_counter() - start):
+                for _ in range(cfg.steps_per_iteration):
+                    obs = self.collect(obs)
+                if self.replay.added >= cfg.warmup_steps:
+                    for _ in range(cfg.updates_per_iteration):
+                        losses = self.update()
+                        if self.first_losses is None:
+                            self.first_losses = {k: float(v) for k, v in losses.items()}
+                self.iteration += 1
+                now = time.perf_counter()
+                self.train_seconds = base_seconds + now - start
+                if self.iteration % cfg.log_every == 0 or self._limit_reached(self.train_seconds):
+                    dt = max(now - last_log, 1e-9)
+                    scalars = self.log(losses, (self.env_steps - log_steps) / dt, (self.agent.updates - log_updates) / dt)
+                    last_log, log_steps, log_updates = now, self.env_steps, self.agent.updates
+                if cfg.checkpoint_minutes > 0 and now - last_ckpt > 60 * cfg.checkpoint_minutes:
+                    self.save()
+                    last_ckpt = now
+        finally:
+            self.save()
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+            if self._writer is not None:
+                self._writer.close()
+        return scalars
+
+    def _on_signal(self, signum, frame):
+        self._stop = True  # finish the iteration, then checkpoint and exit
+
+    def _limit_reached(self, seconds: float) -> bool:
+        cfg = self.train
+        return ((cfg.max_iterations > 0 and self.iteration >= cfg.max_iterations)
+                or (cfg.max_minutes > 0 and seconds >= 60 * cfg.max_minutes))
+
+    # --- logging --------------------------------------------------------------------
+    def success_table(self) -> torch.Tensor:
+        """(K+1, K+1, 2) [objects, handovers] = (successes, episodes) since the last log."""
+        return as_tensor(self.env.episode_stats).detach().cpu().clone()
+
+    def log(self, losses: dict, steps_per_s: float, updates_per_s: float) -> dict:
+        from torch.utils.tensorboard import SummaryWriter
+
+        if self._writer is None:
+            self._writer = SummaryWriter(self.train.log_dir)
+        stats = self.success_table()
+        self.env.clear_episode_stats()
+        scalars = {k: float(v) for k, v in losses.items()}
+        done = stats[..., 1].sum()
+        scalars["success/all"] = float(stats[..., 0].sum() / done) if done > 0 else float("nan")
+        for n, h in (stats[..., 1] > 0).nonzero().tolist():
+            scalars[f"success/n{n}_h{h}"] = float(stats[n, h, 0] / stats[n, h, 1])
+        for key, value in self.env.curriculum_values.items():
+            scalars[f"curriculum/{key}"] = value
+        scalars.update({"perf/env_steps_per_s": steps_per_s, "perf/updates_per_s": updates_per_s})
+        for key, value in scalars.items():
+            self._writer.add_scalar(key, value, self.env_steps)
+        self._writer.add_scalar("time/train_seconds", self.train_seconds, self.env_steps)
+        cur = self.env.curriculum_values
+        eta = ""
+        if self.train.max_minutes > 0:
+            left = max(60 * self.train.max_minutes - self.train_seconds, 0)
+            eta = f" | ETA {int(left // 60)}:{int(left % 60):02d}"
+        print(f"it {self.iteration} | steps {self.env_steps:,} | {steps_per_s:,.0f} steps/s | {updates_per_s:.1f} upd/s"
+              f" | success {scalars['success/all']:.3f} ({int(done)} ep) | gap {cur['table_gap']:.2f}"
+              f" opp {cur['opposite_goal_prob']:.2f} obj {cur['object_count']:.2f}"
+              f" | q {scalars.get('q/mean', float('nan')):.2f} alpha {scalars.get('alpha', float('nan')):.4f}{eta}",
+              flush=True)
+        return scalars
+
+    # --- checkpoints ----------------------------------------------------------------
+    def state_dict(self) -> dict:
+        cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
+        return {
+            "agent": self.agent.state_dict(),
+            "counters": {"iteration": self.iteration, "env_steps": self.env_steps, "train_seconds": self.train_seconds},
+            "curriculum": as_tensor(self.env.curriculum).detach().cpu().clone(),
+            "curriculum_stats": as_tensor(self.env.curriculum_stats).detach().cpu().clone(),
+            "rng": {"torch": torch.get_rng_state(), "cuda": cuda, "generator": self.generator.get_state()},
+            "configs": {k: dataclasses.asdict(v) for k, v in self.configs.items()},
+            "replay": "not saved: refilled after a resume",
+        }
+
+    def save(self, path: str | None = None) -> str:
+        path = path or os.path.join(self.train.log_dir, CHECKPOINT_NAME)
+        tmp = f"{path}.tmp"
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)  # atomic: a crash mid-write never leaves a half checkpoint
+        return path
+
+    def load(self, path: str):
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        self.agent.load_state_dict(state["agent"])
+        c = state["counters"]
+        self.iteration, self.env_steps, self.train_seconds = c["iteration"], c["env_steps"], c["train_seconds"]
+        with torch.no_grad():
+            as_tensor(self.env.curriculum).copy_(state["curriculum"])
+            as_tensor(self.env.curriculum_stats).copy_(state["curriculum_stats"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if state["rng"]["cuda"] is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+        self.generator.set_state(state["rng"]["generator"])

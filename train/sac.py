@@ -1,0 +1,198 @@
+"""Symmetry-aware SAC (Li et al., ICRA 2023, Alg. 1): the losses, the update, and the CLI.
+
+The update is four pure functions named after the paper, called by :meth:`SAC.update`:
+
+- :func:`critic_loss`  Eq. 1, with the (optionally symmetric, Eq. 3) twin critic: Huber of
+  ``Q̄_i(s, a) - [r + γ (1 - terminated) (min_j Q̄'_j(s', a') - α log π(a'|s'))]``, a' ~ π(s');
+  truncation is not termination, so cut-off episodes still bootstrap;
+- :func:`actor_loss`   Eq. 2, with the (optionally shared, Eq. 4) actor: ``α log π(a|s) - min_j Q̄_j(s, a)``;
+- :func:`alpha_loss`   automatic entropy tuning towards ``target_entropy``;
+- :func:`soft_update`  Polyak targets.
+
+Run::
+
+    python -m train.sac --help
+    python -m train.sac --num-envs 4096 --max-minutes 10 --log-dir runs/sac      # GPU, real env
+    python -m train.sac --env toy --device cpu --num-envs 256 --max-minutes 3    # CPU toy task
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from bimanual_newton import spaces
+
+from .networks import NetworkConfig
+from .replay import Batch
+from .symmetry import Critic, Policy, build_networks
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters (defaults: TASK.md, reference code)."""
+
+    lr: float = 4.8e-4
+    """Adam learning rate of actor, critic and alpha."""
+    batch_size: int = 4096
+    gamma: float = 0.98
+    tau: float = 0.005
+    """Polyak weight of the online critic in each target update."""
+    huber_delta: float = 1.0
+    """Huber loss threshold of the critic (0: plain squared error)."""
+    initial_alpha: float = 0.0035
+    target_entropy_per_dim: float = -1.0
+    """Target entropy = this times the action dimension (8)."""
+    actor_every: int = 1
+    """Actor and alpha step every this many critic steps."""
+    grad_clip: float = 0.0
+    """Max gradient norm (0: off)."""
+    compile: bool = False
+    """torch.compile the networks (off on CPU; may change results, FastTD3 notes)."""
+    bf16: bool = False
+    """bfloat16 autocast of the forward passes (CUDA only)."""
+    fused_adam: bool = False
+    """Fused Adam kernels (CUDA only)."""
+
+    def __post_init__(self):
+        for name, lo, hi in (("lr", 1e-7, 1.0), ("gamma", 0.0, 1.0), ("tau", 0.0, 1.0),
+                             ("initial_alpha", 1e-8, 10.0), ("huber_delta", 0.0, 1e6), ("grad_clip", 0.0, 1e6)):
+            if not lo <= getattr(self, name) <= hi:
+                raise ValueError(f"SACConfig.{name} must be in [{lo}, {hi}], got {getattr(self, name)}")
+        if self.batch_size < 1 or self.actor_every < 1:
+            raise ValueError(f"SACConfig.batch_size and actor_every must be >= 1, got {self.batch_size}, {self.actor_every}")
+
+
+def td_error_loss(q: torch.Tensor, target: torch.Tensor, huber_delta: float) -> torch.Tensor:
+    if huber_delta > 0.0:
+        return F.huber_loss(q, target, delta=huber_delta)
+    return F.mse_loss(q, target)
+
+
+def critic_target(batch: Batch, policy: Policy, target_critic: Critic, alpha: torch.Tensor, gamma: float) -> torch.Tensor:
+    """(B,) r + γ (1 - terminated) (min_j Q̄'_j(s', a') - α log π(a'|s')), a' ~ π(s'); no gradient."""
+    with torch.no_grad():
+        next_action, next_log_pi = policy(batch.next_tokens, batch.mask)
+        q1, q2 = target_critic(batch.next_tokens, batch.mask, next_action)
+        next_value = torch.minimum(q1, q2) - alpha * next_log_pi
+        return batch.reward + gamma * (1.0 - batch.terminated) * next_value
+
+
+def critic_loss(batch: Batch, policy: Policy, critic: Critic, target_critic: Critic, alpha: torch.Tensor,
+                gamma: float, huber_delta: float) -> tuple[torch.Tensor, dict]:
+    """Eq. 1 (with Eq. 3 inside ``critic`` when it is symmetric): loss of both twins."""
+    target = critic_target(batch, policy, target_critic, alpha, gamma)
+    q1, q2 = critic(batch.tokens, batch.mask, batch.action)
+    loss = td_error_loss(q1, target, huber_delta) + td_error_loss(q2, target, huber_delta)
+    return loss, {"q": q1.detach().mean(), "target_q": target.mean()}
+
+
+def actor_loss(tokens: torch.Tensor, mask: torch.Tensor, policy: Policy, critic: Critic,
+               alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 2 (with Eq. 4 inside ``policy`` when it is shared): mean of α log π(a|s) - min_j Q̄_j(s, a).
+
+    Returns the loss and log π (B,) of the sampled actions (for :func:`alpha_loss`).
+    """
+    action, log_pi = policy(tokens, mask)
+    q1, q2 = critic(tokens, mask, action)
+    return (alpha * log_pi - torch.minimum(q1, q2)).mean(), log_pi
+
+
+def alpha_loss(log_alpha: torch.Tensor, log_pi: torch.Tensor, target_entropy: float) -> torch.Tensor:
+    """-log α (log π + H_target): raises α while the entropy is below the target."""
+    return -(log_alpha * (log_pi.detach() + target_entropy)).mean()
+
+
+@torch.no_grad()
+def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float):
+    """θ' <- (1 - τ) θ' + τ θ."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.lerp_(s, tau)
+
+
+class SAC:
+    """Networks, target critic, optimisers and α; :meth:`update` is one gradient step of Alg. 1."""
+
+    def __init__(self, config: SACConfig, network: NetworkConfig, symmetry: str, device,
+                 success_distance: float | None = None):
+        self.config, self.network_config, self.symmetry = config, network, symmetry
+        self.device = torch.device(device)
+        self.policy, self.critic = (m.to(self.device) for m in build_networks(network, symmetry, success_distance))
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = torch.tensor(float(torch.log(torch.tensor(config.initial_alpha))), device=self.device,
+                                      requires_grad=True)
+        self.target_entropy = config.target_entropy_per_dim * spaces.ACTION_DIM
+        fused = {"fused": True} if config.fused_adam and self.device.type == "cuda" else {}
+        self.actor_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.lr, **fused)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.lr, **fused)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.lr)
+        self.updates = 0
+        self._policy, self._critic, self._target = self.policy, self.critic, self.target_critic
+        if config.compile:
+            self._policy, self._critic, self._target = (torch.compile(m) for m in (self.policy, self.critic, self.target_critic))
+
+    def _autocast(self):
+        enabled = self.config.bf16 and self.device.type == "cuda"
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
+
+    @torch.no_grad()
+    def act(self, tokens: torch.Tensor, mask: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        with self._autocast():
+            return self._policy(tokens, mask, deterministic)[0].float()
+
+    def _step(self, optimizer, loss, params):
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.grad_clip > 0.0:
+            torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
+        optimizer.step()
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One critic step (and, every ``actor_every``, actor and α steps) and a target update.
+
+        Returns detached scalar tensors (no host sync here).
+        """
+        cfg = self.config
+        alpha = self.log_alpha.detach().exp()
+        with self._autocast():
+            q_loss, info = critic_loss(batch, self._policy, self._critic, self._target, alpha, cfg.gamma, cfg.huber_delta)
+        self._step(self.critic_optimizer, q_loss, self.critic.parameters())
+        out = {"loss/critic": q_loss.detach(), "q/mean": info["q"], "q/target": info["target_q"], "alpha": alpha}
+        if self.updates % cfg.actor_every == 0:
+            self.critic.requires_grad_(False)  # the actor's gradient must not touch the critic
+            with self._autocast():
+                pi_loss, log_pi = actor_loss(batch.tokens, batch.mask, self._policy, self._critic, alpha)
+            self.critic.requires_grad_(True)
+            self._step(self.actor_optimizer, pi_loss, self.policy.parameters())
+            a_loss = alpha_loss(self.log_alpha, log_pi.float(), self.target_entropy)
+            self._step(self.alpha_optimizer, a_loss, [self.log_alpha])
+            out.update({"loss/actor": pi_loss.detach(), "loss/alpha": a_loss.detach(), "entropy": -log_pi.detach().mean()})
+        soft_update(self.target_critic, self.critic, cfg.tau)
+        self.updates += 1
+        return out
+
+    def state_dict(self) -> dict:
+        return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
+                "target_critic": self.target_critic.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
+                "actor_optimizer": self.actor_optimizer.state_dict(), "critic_optimizer": self.critic_optimizer.state_dict(),
+                "alpha_optimizer": self.alpha_optimizer.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict):
+        self.policy.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.target_critic.load_state_dict(state["target_critic"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        self.updates = int(state["updates"])
+
+
+if __name__ == "__main__":
+    from .cli import main
+
+    main()
