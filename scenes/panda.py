@@ -128,19 +128,6 @@ class PandaIndices:
     shapes: tuple[int, ...]
 
 
-def dh_transform(a: float, d: float, alpha: float, theta: float) -> np.ndarray:
-    """Homogeneous 4x4 transform of one modified-DH row: RotX(alpha) TransX(a) RotZ(theta) TransZ(d)."""
-    ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
-    return np.array(
-        [
-            [ct, -st, 0.0, a],
-            [st * ca, ct * ca, -sa, -d * sa],
-            [st * sa, ct * sa, ca, d * ca],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    )
-
-
 def _quat_about(axis, angle: float) -> wp.quat:
     return wp.quat_from_axis_angle(wp.vec3(*axis), float(angle))
 
