@@ -1,0 +1,116 @@
+"""Networks and symmetry: Eq. 3 invariance, Eq. 4 equivariance, masks and slot permutations."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bimanual_newton import spaces
+from bimanual_newton.mirror import mirror_actions, mirror_tokens
+from train.networks import NetworkConfig, phasic_mask
+from train.symmetry import build_networks
+
+SMALL = NetworkConfig(width=32, heads=2, layers=2, feedforward=64, head_hidden=32)
+N, K = 16, 5
+
+
+def random_batch(seed: int = 0, with_inactive: bool = True):
+    g = torch.Generator().manual_seed(seed)
+    tokens = torch.randn(N, K, spaces.TOKEN_DIM, generator=g)
+    # Canonical quaternions (w >= 0), as the env writes them; M keeps that form.
+    quat = tokens[..., spaces.TOKEN_OBJECT][..., spaces.OBJ_QUAT]
+    tokens[..., 17:21] = quat / quat.norm(dim=-1, keepdim=True) * torch.sign(quat[..., 3:4])
+    mask = torch.ones(N, K)
+    if with_inactive:
+        count = torch.randint(1, K + 1, (N,), generator=g)
+        mask = (torch.arange(K) < count[:, None]).float()
+    tokens = tokens * mask.unsqueeze(-1)  # the env zeroes inactive slots
+    action = 2 * torch.rand(N, spaces.ACTION_DIM, generator=g) - 1
+    return tokens, mask, action
+
+
+def networks(symmetry: str, seed: int = 0):
+    torch.manual_seed(seed)
+    policy, critic = build_networks(SMALL, symmetry)
+    return policy.double(), critic.double()
+
+
+@pytest.mark.parametrize("symmetry", ["critic", "both"])
+def test_symmetric_critic_is_invariant(symmetry):
+    _, critic = networks(symmetry)
+    tokens, mask, action = (x.double() for x in random_batch(1))
+    q = critic(tokens, mask, action)
+    q_mirrored = critic(mirror_tokens(tokens), mask, mirror_actions(action))
+    for a, b in zip(q, q_mirrored):
+        assert (a - b).abs().max() <= 1e-5
+    # The plain critic is not invariant: the test can tell.
+    _, plain = networks("none")
+    q, qm = plain(tokens, mask, action), plain(mirror_tokens(tokens), mask, mirror_actions(action))
+    assert (q[0] - qm[0]).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("symmetry", ["actor", "both"])
+def test_shared_actor_is_equivariant(symmetry):
+    policy, _ = networks(symmetry)
+    tokens, mask, _ = (x.double() for x in random_batch(2))
+    a, _ = policy(tokens, mask, deterministic=True)
+    a_of_mirrored, _ = policy(mirror_tokens(tokens), mask, deterministic=True)
+    assert torch.allclose(a_of_mirrored, mirror_actions(a), atol=1e-6)
+    plain, _ = networks("none")
+    a, _ = plain(tokens, mask, deterministic=True)
+    assert not torch.allclose(plain(mirror_tokens(tokens), mask, deterministic=True)[0], mirror_actions(a), atol=1e-3)
+
+
+def test_shared_actor_log_prob_is_sum_of_halves():
+    policy, _ = networks("actor")
+    tokens, mask, _ = (x.double() for x in random_batch(3))
+    torch.manual_seed(5)
+    action, log_pi = policy(tokens, mask)
+    # Independently: each half is tanh of a Gaussian; density of the pre-tanh value, minus log|d tanh|.
+    mean, log_std = policy.actor(torch.cat((tokens, mirror_tokens(tokens))), torch.cat((mask, mask)))
+    arm0 = action[:, :4]
+    arm1_in_mirror = mirror_actions(action)[:, :4]  # arm 1's action seen from the mirrored scene
+    total = 0
+    for half, m, s in ((arm0, mean[:N], log_std[:N]), (arm1_in_mirror, mean[N:], log_std[N:])):
+        u = torch.atanh(half.clamp(-1 + 1e-12, 1 - 1e-12))
+        normal = torch.distributions.Normal(m, s.exp())
+        total = total + (normal.log_prob(u) - torch.log(1 - half ** 2)).sum(-1)
+    assert torch.allclose(log_pi, total, atol=1e-4)
+
+
+@pytest.mark.parametrize("symmetry", ["none", "both"])
+def test_inactive_slots_change_no_output(symmetry):
+    policy, critic = networks(symmetry)
+    tokens, mask, action = (x.double() for x in random_batch(4))
+    garbage = tokens + 10 * torch.randn_like(tokens) * (1 - mask).unsqueeze(-1)
+    assert (garbage != tokens).any()
+    for out, out_g in ((critic(tokens, mask, action), critic(garbage, mask, action)),
+                       ((policy(tokens, mask, True)[0],), (policy(garbage, mask, True)[0],))):
+        for a, b in zip(out, out_g):
+            assert torch.allclose(a, b, atol=1e-9)
+
+
+@pytest.mark.parametrize("symmetry", ["none", "both"])
+def test_permuting_active_slots_changes_no_output(symmetry):
+    policy, critic = networks(symmetry)
+    tokens, mask, action = (x.double() for x in random_batch(5))
+    perm = torch.randperm(K, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(perm, torch.arange(K))
+    pt, pm = tokens[:, perm], mask[:, perm]
+    for a, b in zip(critic(tokens, mask, action), critic(pt, pm, action)):
+        assert torch.allclose(a, b, atol=1e-9)
+    assert torch.allclose(policy(tokens, mask, True)[0], policy(pt, pm, True)[0], atol=1e-9)
+
+
+def test_phasic_mask_hides_handover_slots_until_local_done():
+    d = 0.05
+    tokens = torch.zeros(2, 3, spaces.TOKEN_DIM)
+    obj, goal = slice(14, 17), slice(21, 24)
+    for w in range(2):
+        tokens[w, 0, obj] = torch.tensor([-0.5, 0.0, 0.02])  # local block, table 0
+        tokens[w, 1, obj] = torch.tensor([-0.4, 0.1, 0.02])  # handover block: goal on table 1
+        tokens[w, 1, goal] = torch.tensor([0.5, 0.0, 0.02])
+    tokens[0, 0, goal] = torch.tensor([-0.3, 0.0, 0.02])  # world 0: local block 0.2 m from its goal
+    tokens[1, 0, goal] = torch.tensor([-0.5, 0.01, 0.02])  # world 1: local block at its goal
+    mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
+    assert phasic_mask(tokens, mask, d).tolist() == [[1.0, 0.0, 0.0], [1.0, 1.0, 0.0]]
