@@ -1,0 +1,92 @@
+"""Curriculum rules at their boundaries: "success exceeds the threshold" is strict, and a statistic
+needs ``min_episodes`` episodes (inclusive). Each rule is tried on its own statistic:
+
+- opposite-goal probability: 1-object, 0-handover episodes, ``opposite_threshold``;
+- table gap: 2-object, 1-handover episodes, ``gap_threshold``;
+- object count: episodes with ceil(object count) = 3 objects, summed over handover counts,
+  ``objects_threshold``.
+
+Two configurations: the defaults (0.7 / 0.3 / 0.7 over 200 episodes: 140 / 60 / 140 successes sit
+exactly on the threshold) and distinct binary-exact thresholds (0.75 / 0.25 / 0.625 over 16
+episodes: 12 / 4 / 10), so a rule reading another rule's threshold fails too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+import kernels.curriculum as cur
+from bimanual_newton.config import CurriculumConfig
+from bimanual_newton.curriculum import curriculum_rules
+
+K = 8
+START = np.array([0.10, 0.2, 3.0], np.float32)  # gap, opposite-goal probability, object count (3 blocks)
+SLOT = {"gap": 0, "opposite": 1, "objects": 2}
+BINS = {"opposite": [(1, 0)], "gap": [(2, 1)], "objects": [(3, 0), (3, 1), (3, 2)]}
+"""(objects, handovers) bins each rule reads; the objects rule sums its successes over all three."""
+
+DEFAULT = CurriculumConfig()
+EXACT = CurriculumConfig(opposite_threshold=0.75, gap_threshold=0.25, objects_threshold=0.625, min_episodes=16)
+
+
+def advance(config: CurriculumConfig, stats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = wp.array(START, dtype=wp.float32, device="cpu")
+    s = wp.array(stats.astype(np.float32), dtype=wp.float32, device="cpu")
+    cur.advance_curriculum(rules=curriculum_rules(config), stats=s, curriculum=c)
+    return c.numpy(), s.numpy()
+
+
+def rule_stats(rule: str, successes: int, episodes: int) -> np.ndarray:
+    """``successes`` of ``episodes`` spread over the rule's bins (first bins take the remainders)."""
+    stats = np.zeros((K + 1, K + 1, 2), np.float32)
+    bins = BINS[rule]
+    for i, (n, h) in enumerate(bins):
+        stats[n, h, 0] = successes // len(bins) + (i < successes % len(bins))
+        stats[n, h, 1] = episodes // len(bins) + (i < episodes % len(bins))
+    assert stats[..., 0].sum() == successes and stats[..., 1].sum() == episodes
+    return stats
+
+
+def threshold(config: CurriculumConfig, rule: str) -> float:
+    return getattr(config, f"{rule}_threshold")
+
+
+def step(config: CurriculumConfig, rule: str) -> float:
+    return getattr(config, f"{rule}_step")
+
+
+@pytest.mark.parametrize("config", [DEFAULT, EXACT], ids=["default", "exact"])
+@pytest.mark.parametrize("rule", ["opposite", "gap", "objects"])
+def test_success_exactly_at_the_threshold_does_not_advance(rule, config):
+    episodes = config.min_episodes
+    at = threshold(config, rule) * episodes
+    assert abs(at - round(at)) < 1e-9, "the boundary must be a whole number of successes"
+    stats = rule_stats(rule, int(round(at)), episodes)
+    c, s = advance(config, stats)
+    assert np.array_equal(c, START), (rule, c)
+    assert np.array_equal(s, stats)  # the window goes on
+
+
+@pytest.mark.parametrize("config", [DEFAULT, EXACT], ids=["default", "exact"])
+@pytest.mark.parametrize("rule", ["opposite", "gap", "objects"])
+def test_one_success_above_the_threshold_advances_that_rule_only(rule, config):
+    episodes = config.min_episodes
+    stats = rule_stats(rule, int(round(threshold(config, rule) * episodes)) + 1, episodes)
+    c, s = advance(config, stats)
+    expected = START.copy()
+    expected[SLOT[rule]] += step(config, rule)
+    np.testing.assert_allclose(c, expected, atol=1e-6)
+    assert (s == 0).all()  # a change starts a new window
+
+
+@pytest.mark.parametrize("rule", ["opposite", "gap", "objects"])
+def test_min_episodes_is_inclusive(rule):
+    """All episodes successful: min_episodes episodes advance, one fewer does not."""
+    config = EXACT
+    n = config.min_episodes
+    c, _ = advance(config, rule_stats(rule, n, n))
+    assert c[SLOT[rule]] == pytest.approx(START[SLOT[rule]] + step(config, rule))
+    c, _ = advance(config, rule_stats(rule, n - 1, n - 1))
+    assert np.array_equal(c, START)
