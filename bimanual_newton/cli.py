@@ -13,6 +13,9 @@ from dataclasses import replace
 import numpy as np
 import warp as wp
 
+from scenes.panda import PandaConfig
+from scenes.scene import SceneConfig
+
 from .sim import SimConfig, SolverHealth
 
 
@@ -103,3 +106,14 @@ def world_counts(text: str) -> list[int]:
     if not sizes or any(s < 1 for s in sizes):
         raise SystemExit(f"--num-envs entries must be >= 1, got {text!r}")
     return sizes
+
+
+def add_scene_args(p: argparse.ArgumentParser):
+    """Scene switches (``SceneConfig``) the tools share."""
+    p.add_argument("--link-collisions", choices=("on", "off"), default="on",
+                   help="arm links 1-7 collide (PandaConfig.link_collisions); off: visual only, cheaper physics")
+
+
+def scene_config(args: argparse.Namespace) -> SceneConfig:
+    """The ``SceneConfig`` of the parsed :func:`add_scene_args` options."""
+    return SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions == "on"))

@@ -35,7 +35,8 @@ import warp as wp
 from bimanual_newton import BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
 from scenes.scene import SceneConfig
 from bimanual_newton.cli import (
-    add_sim_args, add_timing_args, append_result, configure_warp, health_fields, health_line, sim_config, world_counts,
+    add_scene_args, add_sim_args, add_timing_args, append_result, configure_warp, health_fields, health_line, scene_config,
+    sim_config, world_counts,
 )
 from bimanual_newton.timing import kernel_profile, time_steps
 
@@ -102,7 +103,7 @@ def print_profile(label: str, rows: list[tuple[str, float, int]], top: int = 15)
 
 def bench(num_worlds: int, args) -> dict:
     cfg = EnvConfig(curriculum=CurriculumConfig(mode="fixed", objects_initial=args.objects, objects_final=args.objects),
-                    sim=sim_config(args), seed=args.seed)
+                    sim=sim_config(args), scene=scene_config(args), seed=args.seed)
     t0 = time.perf_counter()
     env = make_env(num_worlds, device=args.device, config=cfg)
     build_s = time.perf_counter() - t0
@@ -179,6 +180,7 @@ def main(argv=None):
     add_timing_args(p)
     add_sim_args(p)
     p.add_argument("--seed", type=int, default=0)
+    add_scene_args(p)
     p.add_argument("--profile", action="store_true", help="also print per-kernel GPU time (CUDA only)")
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args(argv)

@@ -21,11 +21,11 @@ import numpy as np
 import warp as wp
 
 from bimanual_newton.cli import (
-    add_sim_args, add_timing_args, append_result, configure_warp, health_fields, health_line, sim_config, world_counts,
+    add_scene_args, add_sim_args, add_timing_args, append_result, configure_warp, health_fields, health_line, scene_config,
+    sim_config, world_counts,
 )
 from bimanual_newton.sim import SimConfig, Simulation, resolve_device
 from bimanual_newton.timing import kernel_profile, time_steps
-from scenes.panda import PandaConfig
 from scenes.scene import SceneConfig, build_scene, resting_block_poses
 
 
@@ -77,15 +77,14 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_timing_args(p)
     add_sim_args(p)
-    p.add_argument("--link-collisions", choices=("on", "off"), default="on",
-                   help="arm links collide (PandaConfig.link_collisions); off: visual only, faster")
+    add_scene_args(p)
     p.add_argument("--profile", action="store_true", help="also print per-kernel GPU time (CUDA only)")
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args(argv)
     configure_warp(args)
     args.device = resolve_device(args.device)
     sim_cfg = sim_config(args)
-    scene_cfg = SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions == "on"))
+    scene_cfg = scene_config(args)
     sizes = world_counts(args.num_envs)
     rows = []
     for n in sizes:

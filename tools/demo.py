@@ -35,10 +35,11 @@ import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, make_env
 from bimanual_newton.expert import ExpertConfig, ScriptedExpert
-from bimanual_newton.cli import add_common_args, add_sim_args, configure_warp, sim_config
+from bimanual_newton.cli import add_common_args, add_scene_args, add_sim_args, configure_warp, scene_config, sim_config
 from bimanual_newton.sim import SimConfig
 from kernels.task import END_REASONS
 from scenes.layout import resting_height
+from scenes.scene import SceneConfig
 
 OPPOSITE = {"local": 0.0, "handover": 1.0, "mixed": CurriculumConfig().opposite_initial}
 """Opposite-goal probability of each ``--task``."""
@@ -68,7 +69,8 @@ def high_goals(env, obs) -> torch.Tensor:
     return high.sum(-1).cpu()
 
 
-def task_config(task: str, objects: int, gap: float, seed: int = 0, sim: SimConfig | None = None) -> EnvConfig:
+def task_config(task: str, objects: int, gap: float, seed: int = 0, sim: SimConfig | None = None,
+                scene: SceneConfig | None = None) -> EnvConfig:
     """EnvConfig of a fixed curriculum: ``objects`` blocks, ``task``'s opposite-goal probability, ``gap``."""
     if task not in OPPOSITE:
         raise ValueError(f"task must be one of {sorted(OPPOSITE)}, got {task!r}")
@@ -79,7 +81,7 @@ def task_config(task: str, objects: int, gap: float, seed: int = 0, sim: SimConf
         opposite_initial=p, opposite_final=max(p, base.opposite_final),
         gap_initial=gap, gap_final=max(gap, base.gap_final),
     )
-    return EnvConfig(curriculum=curriculum, sim=sim or SimConfig(), seed=seed)
+    return EnvConfig(curriculum=curriculum, sim=sim or SimConfig(), scene=scene or SceneConfig(), seed=seed)
 
 
 def run_episodes(env, expert: ScriptedExpert, episodes: int, recorder=None) -> list[Episode]:
@@ -134,11 +136,12 @@ def main(argv: list[str] | None = None):
     parser.add_argument("--usd-worlds", default="0", help="comma-separated worlds to record, or 'all'")
     parser.add_argument("--quiet", action="store_true", help="no line per episode")
     add_sim_args(parser)
+    add_scene_args(parser)
     args = parser.parse_args(argv)
     configure_warp(args)
 
     t0 = time.perf_counter()
-    env = make_env(args.num_envs, args.device, task_config(args.task, args.objects, args.gap, args.seed, sim_config(args)))
+    env = make_env(args.num_envs, args.device, task_config(args.task, args.objects, args.gap, args.seed, sim_config(args), scene_config(args)))
     expert = ScriptedExpert(env, ExpertConfig(handover_first=args.handover_first))
     recorder = None
     if args.export_usd:
