@@ -1,11 +1,13 @@
-"""The task env: zero-copy views, masked resets, reward against numpy, IK tracking of actions."""
+"""The task env: zero-copy views, reward against numpy, IK tracking of actions, final observations.
+
+Masked resets: tests/test_masked_reset.py; episode ends: tests/test_ends.py.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
-import warp as wp
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.spaces import ACTION_DIM
@@ -38,32 +40,6 @@ def test_returned_tensors_are_views_of_warp_buffers(env):
     for tensor, array in pairs:
         assert tensor.data_ptr() == array.ptr
     assert obs2.policy.data_ptr() == obs.policy.data_ptr()  # the same buffer, written in place
-
-
-def test_masked_reset_leaves_other_worlds_bit_identical(env):
-    for _ in range(2):
-        env.step(torch.rand(2, ACTION_DIM) * 2 - 1)
-    before = {name: arr.numpy().copy() for name, arr in _world_arrays(env).items()}
-    mask = wp.array([1, 0], dtype=wp.int32, device=env.sim.device)
-    env._reset_worlds(mask)
-    after = {name: arr.numpy() for name, arr in _world_arrays(env).items()}
-    q_start = env.sim.scene.indices.arm_q_start.numpy()
-    coords_per_world = env.sim.model.joint_coord_count // env.num_envs
-    for name in before:
-        if name == "joint_q":
-            w1 = slice(coords_per_world, 2 * coords_per_world)
-            assert np.array_equal(before[name][w1], after[name][w1]), name
-            assert not np.array_equal(before[name][:coords_per_world], after[name][:coords_per_world])
-        else:
-            assert np.array_equal(before[name][1], after[name][1]), name
-    assert not np.array_equal(before["policy"][0], after["policy"][0])
-    assert q_start.shape == (2, 2)
-
-
-def _world_arrays(env) -> dict:
-    b = env.obs_buf
-    return {"policy": b.policy, "tokens": b.tokens, "goals": env.episode.goals, "episode_step": env.episode.episode_step,
-            "table_gap": env.sim.table_gap, "base_offset": env.sim.base_offset, "joint_q": env.sim.state_0.joint_q}
 
 
 def test_reward_and_success_match_numpy_from_body_poses(env):

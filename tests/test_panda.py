@@ -6,15 +6,14 @@ import math
 
 import numpy as np
 import pytest
-import warp as wp
 
 import newton
 from bimanual_newton.arm_ik import ArmIK
 from bimanual_newton.sim import Simulation
-from scenes.panda import JOINT_LOWER, JOINT_UPPER, JOINT_VELOCITY_LIMIT
 from scenes.scene import READY_Q, build_scene, resting_block_poses
 
-from .helpers import down_targets, drive_tcp, tcp_positions
+from .helpers import drive_tcp, tcp_positions
+from .test_limits import DATASHEET_LOWER, DATASHEET_UPPER, DATASHEET_VELOCITY
 
 # Franka datasheet, modified DH (a_{i-1}, d_i, alpha_{i-1}); flange d = 0.107, TCP 0.1034 past it,
 # the hand turned -45 degrees about the flange axis. Written out here, independent of scenes.panda.
@@ -66,7 +65,7 @@ def test_forward_kinematics_matches_modified_dh(cpu_scene_2):
     ik = ArmIK(Simulation(cpu_scene_2))
     for trial in range(6):  # 6 trials x 2 worlds x 2 arms = 24 random configurations
         q = state.joint_q.numpy()
-        sample = rng.uniform(JOINT_LOWER, JOINT_UPPER, size=(*starts.shape, 7))
+        sample = rng.uniform(DATASHEET_LOWER, DATASHEET_UPPER, size=(*starts.shape, 7))
         q[starts[..., None] + np.arange(7)] = sample
         state.joint_q.assign(q)
         newton.eval_fk(model, state.joint_q, state.joint_qd, state)
@@ -97,7 +96,7 @@ def test_joint_limits_enforced(one_world_sim):
     """
     sim = one_world_sim
     starts = sim.scene.indices.arm_q_start.numpy()[0]
-    lower, upper, vmax = np.array(JOINT_LOWER), np.array(JOINT_UPPER), np.array(JOINT_VELOCITY_LIMIT)
+    lower, upper, vmax = np.array(DATASHEET_LOWER), np.array(DATASHEET_UPPER), np.array(DATASHEET_VELOCITY)
     goal = np.tile(np.array(READY_Q[:7]), (2, 1))
     pushed = [[0, 3, 4, 6], [0, 4, 6]]
     goal[0, pushed[0]] = upper[pushed[0]] + 0.3
@@ -118,21 +117,6 @@ def test_joint_limits_enforced(one_world_sim):
         assert np.all(np.abs(final[a, pushed[a]]) < 5e-3), final[a]  # resting on the limit
         assert np.all(worst[a] < 0.06), worst[a]
     assert np.isfinite(q).all()
-
-
-def test_ik_targets_respect_limits_and_speed(one_world_sim):
-    """An unreachable TCP target: IK targets stay in the limits and move at most v_max * dt."""
-    sim = one_world_sim
-    ik = ArmIK(sim)
-    starts = sim.scene.indices.arm_q_start.numpy()[0]
-    far = wp.array([[wp.vec3(-3.0, 2.0, 3.0), wp.vec3(3.0, -2.0, -1.0)]], dtype=wp.vec3)
-    ik.solve(far, down_targets(sim))
-    q = sim.state_0.joint_q.numpy()[starts[:, None] + np.arange(7)]
-    tq = sim.control.joint_target_q.numpy()[starts[:, None] + np.arange(7)]
-    assert np.all(tq >= np.array(JOINT_LOWER) - 1e-6) and np.all(tq <= np.array(JOINT_UPPER) + 1e-6)
-    step = np.abs(tq - q)
-    assert np.all(step <= np.array(JOINT_VELOCITY_LIMIT) * sim.config.control_dt + 1e-5)
-    assert step.max() > 0.1, "the target is far: some joint should move at its speed limit"
 
 
 def test_grasp_lift_and_hold_block():
