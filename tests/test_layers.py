@@ -10,7 +10,6 @@ from __future__ import annotations
 import ast
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -67,16 +66,39 @@ def test_layer_check_sees_a_climbing_import(tmp_path, monkeypatch):
     assert layer_violations() == ["kernels.bad imports bimanual_newton (layer 2 above 1)"]
 
 
-def _import_alone(module: str) -> tuple[str, int, str]:
-    r = subprocess.run([sys.executable, "-c", f"import {module}"], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    return module, r.returncode, r.stderr.strip().splitlines()[-1] if r.returncode else ""
+_FORK_IMPORTER = """
+import importlib, os, sys, traceback
+import numpy, torch, warp, newton, mujoco, mujoco_warp, rsl_rl, tensordict  # third-party, loaded once
+failures = []
+for name in sys.argv[1:]:
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: none of the project's modules is loaded yet
+        os.close(read)
+        try:
+            importlib.import_module(name)
+            code = 0
+        except BaseException:
+            os.write(write, traceback.format_exc().strip().splitlines()[-1].encode())
+            code = 1
+        os._exit(code)
+    os.close(write)
+    message = os.read(read, 4096).decode()
+    _, status = os.waitpid(pid, 0)
+    if status != 0:
+        failures.append(f"{name}: {message}")
+print("\\n".join(failures))
+sys.exit(1 if failures else 0)
+"""
 
 
 def test_every_module_imports_on_its_own():
+    """Each module is imported first in a process that has loaded none of the project's modules
+    (forked from one that holds only the third-party libraries, so the check stays fast)."""
     names = [m for m, _ in modules()]
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        failures = [r for r in pool.map(_import_alone, names) if r[1] != 0]
-    assert failures == [], failures
+    r = subprocess.run([sys.executable, "-c", _FORK_IMPORTER, *names], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr[-2000:]
 
 
 @pytest.mark.parametrize("module", ["bimanual_newton.spaces", "bimanual_newton", "scenes.spaces", "scenes.layout"])
