@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
+# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sac]
+#   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
+#             commit before issue 9, carried in) against this tree, interleaved twice on one card;
+#             both with link collisions off (the old default), then this tree with them on, and the
+#             bare physics with and without link collisions.
+#   experts:  the scripted expert over 4096 episodes with link collisions on: 1 block local, 1 block
+#             handover at 0.30 m, 2 / 4 / 8 blocks mixed (side by side: only success rates count).
+set -u
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+mode=${1:-refactor}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+quiet() { grep -v "^Module" | tee -a "$1"; }
+envb() { timeout 300 python -m tools.bench_env --device cuda --num-envs 4096 --steps 10 --repeats 3 "$@" 2>&1 | quiet "$OUT/bench_env.log" | grep -E "bench_env|Error|error|Traceback|^\|" ; }
+if [ "$mode" = "refactor" ]; then
+  for round in 1 2; do
+    echo "== round $round: before (pre-refactor tree, link collisions off by its default)"
+    (cd .before && envb --out "$OUT/before.jsonl")
+    echo "== round $round: after (this tree, --link-collisions off)"
+    envb --link-collisions off --out "$OUT/after.jsonl"
+  done
+  echo "== after, link collisions on (the new default)"
+  envb --link-collisions on --out "$OUT/after_collisions.jsonl"
+  for lc in off on; do
+    echo "== bench_sim 4096 x 8, link collisions $lc"
+    timeout 300 python -m tools.bench_sim --device cuda --num-envs 4096 --steps 10 --repeats 3 --link-collisions $lc \
+      --out "$OUT/sim.jsonl" 2>&1 | quiet "$OUT/bench_sim.log" | grep -E "bench_sim|Error|Traceback"
+  done
+fi
+if [ "$mode" = "experts" ]; then
+  run() { name=$1; shift; timeout 520 python -m tools.demo --device cuda --num-envs 4096 --quiet "$@" > "$OUT/demo_$name.log" 2>&1; }
+  run local1 --task local --objects 1 --gap 0.10 &
+  run handover1 --task handover --objects 1 --gap 0.30 &
+  run mixed2 --task mixed --objects 2 &
+  run mixed4 --task mixed --objects 4 &
+  wait
+  run mixed8 --task mixed --objects 8
+  for n in local1 handover1 mixed2 mixed4 mixed8; do echo "== demo $n"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
+fi
