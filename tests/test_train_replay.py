@@ -52,9 +52,9 @@ def test_ring_wraps_and_keeps_the_newest_rows():
 def test_future_steps_never_cross_an_episode_boundary():
     replay = ReplayBuffer(ReplayConfig(capacity=4 * 7), num_envs=4, max_objects=2, device="cpu")
     # World 0 never ends, world 1 ends every 2 steps (auto-reset), world 2 ends once,
-    # world 3 goes non-finite at step 9 (that transition must never be drawn).
+    # world 3 goes non-finite at step 12 (that transition must never be drawn).
     ends = {1: set(range(1, 40, 2)), 2: {10}}
-    fill(replay, ends, steps=17, nonfinite={(3, 9)})  # wraps more than twice
+    fill(replay, ends, steps=17, nonfinite={(3, 12)})  # wraps more than twice
     g = torch.Generator().manual_seed(1)
     row, world = replay.sample_indices(4000, g)
     future = replay.future_rows(row, world, g)
@@ -63,9 +63,9 @@ def test_future_steps_never_cross_an_episode_boundary():
     assert (later[:, 1] >= now[:, 1]).all(), "future step before the transition"
     # Every stored step is a global step still in the ring (10..16), none from an overwritten row.
     assert later[:, 1].min() >= 10 and later[:, 1].max() <= 16
-    nonfinite = (world == 3) & (now[:, 1] == 9)
+    nonfinite = (world == 3) & (now[:, 1] == 12)
     assert not nonfinite.any()
-    assert not ((world == 3) & (later[:, 1] == 9)).any()
+    assert not ((world == 3) & (later[:, 1] == 12)).any()
     # Futures really reach later steps (not always t' = t), incl. across the ring's wrap.
     assert (later[:, 1] > now[:, 1]).float().mean() > 0.3
     # World 1's two-step episodes: from an episode's first step the future is that step or the next.
@@ -83,7 +83,7 @@ def reference_reward(achieved, desired, mask, d_eps):
 
 
 def moving_replay(k: int = 3, n: int = 4, steps: int = 12):
-    """Block 0 slides 1 cm per step in x, block 1 never moves, slot 2 is inactive; episodes of 4 steps."""
+    """Block 0 slides 4 cm per step in x, block 1 never moves, slot 2 is inactive; episodes of 4 steps."""
     replay = ReplayBuffer(ReplayConfig(capacity=n * 64), num_envs=n, max_objects=k, device="cpu")
     mask = torch.tensor([1.0, 1.0, 0.0]).expand(n, k)
     goal = torch.tensor([[0.4, 0.0, 0.02], [-0.5, 0.1, 0.02], [0.0, 0.0, 0.0]])
@@ -92,7 +92,7 @@ def moving_replay(k: int = 3, n: int = 4, steps: int = 12):
 
         def tokens_at(step):
             tok = torch.zeros(n, k, 24)
-            tok[:, 0, 14:17] = torch.tensor([-0.5 + 0.01 * step, 0.0, 0.02])
+            tok[:, 0, 14:17] = torch.tensor([-0.5 + 0.04 * step, 0.0, 0.02])
             tok[:, 1, 14:17] = torch.tensor([-0.4, -0.1, 0.02])
             tok[:, :, 21:24] = goal
             tok[:, :, 0] = s - t  # episode id
@@ -121,9 +121,9 @@ def test_relabelled_rewards_follow_the_reward_rule_on_relabelled_goals():
         changed = (goals != batch.tokens[..., 21:24]).any(-1).any(-1)
         assert 0.6 < changed.float().mean() < 0.95  # about 80 % relabelled
         # Relabelled goals on the moving block are its position at a later step of the same episode:
-        # x = -0.5 + 0.01 t' with t + 1 <= t' <= 4 (positions after the step).
-        t_now = torch.round((batch.tokens[:, 0, 14] + 0.5) / 0.01)
-        t_goal = torch.round((goals[changed, 0, 0] + 0.5) / 0.01)
+        # x = -0.5 + 0.04 t' with t + 1 <= t' <= 4 (positions after the step).
+        t_now = torch.round((batch.tokens[:, 0, 14] + 0.5) / 0.04)
+        t_goal = torch.round((goals[changed, 0, 0] + 0.5) / 0.04)
         assert ((t_goal >= t_now[changed] + 1) & (t_goal <= 4)).all()
         assert (out.reward > -1).any(), "some relabelled goals are achieved"
 
@@ -144,7 +144,7 @@ def test_unmoved_objects_get_goals_inside_the_goal_region():
     assert unmoved[:, :2].std(0).min() > 0.05  # fresh draws, not the stored goal
     # The moving block keeps hindsight goals (its own later positions, on table 0's x range).
     moved = out.tokens[:, 0, 21:24]
-    assert ((moved[:, 0] > -0.5) & (moved[:, 0] <= -0.46 + 1e-6)).all()
+    assert ((moved[:, 0] > -0.5) & (moved[:, 0] <= -0.34 + 1e-6)).all()
     # "future" gives the unmoved block its own position instead.
     fut = relabel(batch, replay, RelabelConfig(mode="future", fraction=1.0), task, scene, g)
     assert torch.allclose(fut.tokens[:, 1, 21:24], torch.tensor([-0.4, -0.1, 0.02]).expand(1024, 3))
