@@ -232,7 +232,9 @@ def add_panda(
         raise ValueError(f"joint_q needs 7 arm angles and 1 finger coordinate, got {len(joint_q)} values")
     gravcomp = {"mujoco:gravcomp": 1.0}
     visual = newton.ModelBuilder.ShapeConfig(density=0.0, collision_group=0, has_shape_collision=False)
-    link_cfg = newton.ModelBuilder.ShapeConfig(density=0.0, collision_group=collision_group, mu=0.8)
+    # gap 0: a link pair enters MuJoCo's contact buffer only when it touches (Newton's default
+    # 0.1 m detection gap would fill it with inactive entries; a pair takes the larger gap).
+    link_cfg = newton.ModelBuilder.ShapeConfig(density=0.0, collision_group=collision_group, mu=0.8, gap=0.0)
     hand_cfg = newton.ModelBuilder.ShapeConfig(density=0.0, collision_group=collision_group, mu=0.8)
     pad_cfg = newton.ModelBuilder.ShapeConfig(
         density=0.0,
