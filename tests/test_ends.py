@@ -184,30 +184,40 @@ def test_a_block_off_the_table_truncates_its_world(vec_env):
 
 
 def test_a_pad_on_the_table_truncates_on_the_step_it_comes_within_contact_height(vec_env):
-    """Arm 0 of world 0 is driven straight down (dz = -1, fingers closed; its block moved out of the
-    way). The step whose final TCP height is below pad half height + table_contact_height is the
-    step that truncates with "pad hit table"; every step before it goes on. World 1 never ends."""
+    """Arm 0 of world 0 is lowered onto its table (fingers closed, its block moved out of the way),
+    the last few millimetres at about 1 mm per step. The step whose final TCP height is below pad
+    half height + table_contact_height is the step that truncates with "pad hit table"; every step
+    before it goes on. World 1 never ends (idle counters are held at zero)."""
     env = vec_env.env
     reset_far_from_goals(env)
     pose = block_q(env)[0]
     tcp = env.ik.tcp_pose.numpy()[0, 0, :3]
     pose[1] = tcp[1] + (0.25 if tcp[1] < 0 else -0.25)  # 25 cm along the table from the hand
     set_block_q(env, 0, pose)
-    actions = zeros()
-    actions[0, 2], actions[0, 3] = -1.0, -1.0
+    top = CONFIG.scene.table_top
     limit = PAD_HALF_HEIGHT + CONTACT_HEIGHT  # TCP height above the table top at contact
-    for k in range(1, 10):
+    step_size = CONFIG.action.max_tcp_speed * env.sim.config.control_dt
+    w = CONFIG.action.target_filter
+    heights = []
+    for k in range(1, 40):
+        height = env.ik.tcp_pose.numpy()[0, 0, 2] - top
+        aim = height - (0.03 if height > limit + 0.02 else 0.001)  # fast, then 1 mm per step
+        previous = read(env, "tcp_target")[0, 0, 2] - top
+        actions = zeros()
+        actions[0, 2] = float(np.clip(((aim - w * height - (1 - w) * previous) / w) / step_size, -1.0, 1.0))
+        actions[0, 3] = -1.0
+        write(env, "idle_count", np.zeros(N))
         _, _, terminated, truncated, info = env.step(actions)
-        height = info["final_observation"].robot[0, 0, 2].item()  # scene frame: above the table top
+        heights.append(info["final_observation"].robot[0, 0, 2].item())  # scene frame: above the table top
         reason = reasons(info["end_reason"].tolist())
-        assert reason[1] == "running"
-        if height < limit:
-            assert reason[0] == "pad hit table" and truncated[0] and not terminated[0], (k, height)
+        assert reason[1] == "running", k
+        if heights[-1] < limit:
+            assert reason[0] == "pad hit table" and truncated[0] and not terminated[0], (k, heights)
             break
-        assert reason[0] == "running", (k, height, reason)
+        assert reason[0] == "running", (k, heights[-3:], reason)
     else:
-        pytest.fail("the hand never came down to the table")
-    assert k > 1, "the hand must come down over several steps for the boundary to mean anything"
+        pytest.fail(f"the hand never came down to the table: {heights}")
+    assert heights[-2] - limit < 0.003, f"the last step before contact must be within 3 mm of it: {heights[-4:]}"
 
 
 def test_a_non_finite_hand_ends_that_world_alone():

@@ -95,6 +95,17 @@ def test_restarting_worlds_leave_the_others_bit_identical(envs):
     kept = ~RESET
     for name in got:
         assert np.array_equal(got[name][kept], want[name][kept]), f"{name} of an untouched world changed"
+    # The same code runs in both envs (a reset pass with an empty mask in b), so a reset that
+    # ignored its mask would change b's world 1 too: world 1 must also have just gone on.
+    for name in ("goals", "num_objects", "num_handovers", "object_table", "goal_table", "episode_index",
+                 "episode_counts", "table_gap", "base_offset", "object_active", "joint_X_p", "tcp_target_rot"):
+        assert np.array_equal(got[name][kept], before[name][kept]), f"{name} of a running world changed"
+    assert (got["episode_step"][kept] == before["episode_step"][kept] + 1).all()
+    assert (got["episode_length"][kept] == got["episode_step"][kept]).all()
+    dt = a.sim.config.control_dt
+    np.testing.assert_allclose(got["tcp_vel"][kept], (got["tcp_prev"][kept] - before["tcp_prev"][kept]) / dt, atol=1e-4)
+    assert (np.abs(got["tcp_vel"][kept]) > 1e-3).any() and (got["qacc_warmstart"][kept] != 0).any()
+    assert not np.array_equal(got["tcp_target"][kept], got["tcp_prev"][kept])  # the filter was not restarted
 
     # The restarted worlds: a fresh episode, at rest, no warm start, the action filter at the TCP.
     for name in ("episode_step", "success_steps", "idle_count"):
