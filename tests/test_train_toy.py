@@ -1,0 +1,85 @@
+"""The toy env keeps the env's contract; the learner learns it (long test, opt-in)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+import torch
+
+from bimanual_newton import spaces
+from bimanual_newton.reward import compute_reward
+from kernels.task import END_REASONS
+from train.toy import ToyConfig, ToyEnv
+
+
+def test_toy_env_keeps_the_env_contract():
+    env = ToyEnv(64, "cpu", ToyConfig(num_objects=2, seed=1))
+    obs = env.reset()
+    k = env.max_objects
+    assert obs.tokens.shape == (64, k, spaces.TOKEN_DIM) and obs.policy.shape == (64, spaces.policy_dim(k))
+    g = torch.Generator().manual_seed(0)
+    ended = torch.zeros(64, dtype=torch.bool)
+    for _ in range(env.max_episode_length + 2):
+        before = obs.tokens.clone()
+        obs, reward, terminated, truncated, info = env.step(2 * torch.rand(64, 8, generator=g) - 1)
+        final = info["final_observation"]
+        twin, success = compute_reward(final.achieved_goal, final.desired_goal, final.object_mask, env.config.task)
+        assert torch.equal(twin, reward) and torch.equal(success, info["success"])
+        # Tokens are [robot (14), object (7), goal (3)] of the same observation.
+        assert torch.equal(obs.tokens[..., :14], obs.robot.flatten(1)[:, None].expand(-1, k, -1))
+        assert torch.equal(obs.tokens[..., 14:21], obs.objects) and torch.equal(obs.tokens[..., 21:], obs.desired_goal)
+        assert (obs.object_mask.sum(-1) == 2).all()
+        done = terminated | truncated
+        assert not (terminated & truncated).any()
+        names = [END_REASONS[int(c)] for c in info["end_reason"][done]]
+        assert all(n != "running" for n in names)
+        assert all((n == "success") == bool(t) for n, t in zip(names, terminated[done]))
+        # A finished world restarted: its new observation is not its final one.
+        if done.any():
+            assert not torch.equal(obs.tokens[done], final.tokens[done])
+        assert not torch.equal(before, obs.tokens)
+        ended |= done
+    assert ended.all(), "the time limit ends every episode"
+    stats = env.episode_stats
+    assert stats[..., 1].sum() >= 64 and stats[2, :, 1].sum() == stats[..., 1].sum()
+
+
+def toy_success(policy, config: ToyConfig, worlds: int = 256) -> float:
+    """Deterministic success rate over one episode per world on a fresh toy env."""
+    env = ToyEnv(worlds, "cpu", config)
+    obs = env.reset()
+    finished = torch.zeros(worlds, dtype=torch.bool)
+    succeeded = torch.zeros(worlds, dtype=torch.bool)
+    for _ in range(env.max_episode_length):
+        obs, _, terminated, truncated, _ = env.step(policy(obs))
+        new = (terminated | truncated) & ~finished
+        succeeded |= new & terminated
+        finished |= new
+    return float(succeeded.float().mean())
+
+
+@pytest.mark.skipif(os.environ.get("TRAIN_LEARNING_TEST") != "1", reason="3 + 3 minutes of CPU: set TRAIN_LEARNING_TEST=1")
+def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
+    from train.cli import build_configs, build_runner, parse_args
+    from train.policy import load_policy
+
+    yaml = tmp_path / "toy.yaml"
+    yaml.write_text(
+        "network: {width: 64, heads: 2, layers: 1, feedforward: 128, head_hidden: 64}\n"
+        "sac: {batch_size: 256, lr: 0.001}\nreplay: {capacity: 200000}\n"
+        "train: {warmup_steps: 20, updates_per_iteration: 2, log_every: 200}\n"
+        "toy: {scene: {max_objects: 2}}\n")
+    results = {}
+    for mode in ("object", "none"):
+        args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "16", "--max-minutes", "3",
+                           "--relabel", mode, "--log-dir", str(tmp_path / mode), "--config", str(yaml)])
+        runner = build_runner(build_configs(args))
+        start = time.process_time()
+        runner.run()
+        policy = load_policy(str(tmp_path / mode / "checkpoint.pt"))
+        results[mode] = toy_success(policy, runner.env.config)
+        print(mode, results[mode], "cpu s", time.process_time() - start)
+    assert results["object"] >= 0.9, results
+    assert results["object"] > results["none"] + 0.2, results
