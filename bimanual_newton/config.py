@@ -64,16 +64,40 @@ class TaskConfig:
     """An object this far below the table top has fallen off (episode truncated)."""
     table_contact_height: float = 0.005
     """A finger pad's lowest point this close to its table top counts as hitting the table."""
-    object_region: tuple[float, float] = (0.5, 0.36)
-    """Initial block centres: (x, y) extent of a region on each table, centred on the table."""
+    object_region: tuple[float, float] = (0.4, 0.3)
+    """Initial block centres: (x, y) extent of a region on each table, centred on the table's region
+    centre (``SceneConfig.region_centre_x``); reference code 0.4 x 0.3 m."""
     goal_region: tuple[float, float, float] = (0.4, 0.3, 0.2)
-    """Goal box per table (x, y, height above the resting height), centred on the table."""
+    """Goal box per table (x, y, height above the resting height), centred like ``object_region``."""
+    goal_spacing: tuple[float, float] = (0.24, 0.08)
+    """(sx, sy): a goal is redrawn unless, for every other goal on its table, |dx| > sx or |dy| > sy
+    (reference code: 0.24, 0.08 m; with the 20 cm block along x, resting goal blocks never touch)."""
+    object_spacing: tuple[float, float] = (0.24, 0.08)
+    """(sx, sy) of the same rule for the initial blocks of one table. With ``object_yaw="noise"``
+    choose it at least the rotated footprint, or blocks may start overlapping."""
+    placement_tries: int = 100
+    """Uniform candidates drawn per goal (and per initial block) before the placement of its table
+    restarts; see ``placement_restarts``."""
+    placement_restarts: int = 8
+    """When no candidate of ``placement_tries`` satisfies the spacing rule, redraw all positions of
+    that table so far (up to this many times), then try the other table (a start table or goal table
+    that changes this way changes the handover count), and only then keep the best candidate
+    (the largest min over neighbours of max(|dx| / sx, |dy| / sy)), counted in
+    ``EpisodeSampling.placement_fallbacks``. Never needed at 8 blocks with the defaults in tests."""
+    air_goal_rule: str = "episode"
+    """``"episode"`` (reference): with probability ``air_goal_prob`` an episode with no handover goal
+    and at most ``air_goal_max_objects`` blocks lifts one goal per table (its lowest-numbered) into the
+    air. ``"object"`` (ours before): every local goal draws "air" with ``air_goal_prob``; the first one
+    per table takes it; any block count."""
     air_goal_prob: float = 0.5
-    """Chance that a goal on the object's own table is in the air (handover goals rest on the table).
-    At most one goal per table is in the air (one hand holds it), so with several local goals on a
-    table the first one that draws "air" takes it."""
+    """Chance of air goals: per eligible episode (``air_goal_rule="episode"``) or per local goal ("object")."""
+    air_goal_max_objects: int = 2
+    """Episodes with more blocks than this get no air goal (``air_goal_rule="episode"``; reference 2)."""
+    object_yaw: str = "flip"
+    """Initial block yaw: ``"flip"`` (reference) 0 or pi with equal chance; ``"noise"`` uniform in
+    +-``object_yaw_noise``."""
     object_yaw_noise: float = 0.3
-    """Initial block yaw is uniform in +-this about the across-the-gap axis."""
+    """Yaw range of ``object_yaw="noise"`` about the across-the-gap axis."""
     base_position_noise: float = 0.02
     """Robot base offset (forward, left) per episode, uniform in +-this."""
     base_yaw_noise: float = 0.05
@@ -95,6 +119,21 @@ class TaskConfig:
         for name in ("object_region", "goal_region"):
             if any(v <= 0.0 for v in getattr(self, name)):
                 raise ValueError(f"TaskConfig.{name} must be positive, got {getattr(self, name)}")
+        for name in ("goal_spacing", "object_spacing"):
+            sx, sy = getattr(self, name)
+            if not (0.0 < sx <= 1.0 and 0.0 < sy <= 1.0):
+                raise ValueError(f"TaskConfig.{name} must be (sx, sy) in (0, 1] m, got {getattr(self, name)}")
+        if not 1 <= self.placement_tries <= 10000:
+            raise ValueError(f"TaskConfig.placement_tries must be in [1, 10000], got {self.placement_tries}")
+        if not 0 <= self.placement_restarts <= 1000:
+            raise ValueError(f"TaskConfig.placement_restarts must be in [0, 1000], got {self.placement_restarts}")
+        if self.air_goal_rule not in ("episode", "object"):
+            raise ValueError(f"TaskConfig.air_goal_rule must be 'episode' or 'object', got {self.air_goal_rule!r}")
+        if not 0 <= self.air_goal_max_objects <= 16:
+            raise ValueError(f"TaskConfig.air_goal_max_objects must be in [0, 16], got {self.air_goal_max_objects}")
+        if self.object_yaw not in ("flip", "noise"):
+            raise ValueError(f"TaskConfig.object_yaw must be 'flip' or 'noise', got {self.object_yaw!r}")
+        _check_range("TaskConfig", "object_yaw_noise", self.object_yaw_noise, 0.0, 3.1416)
 
 
 @dataclass(frozen=True)
@@ -117,9 +156,28 @@ class CurriculumConfig:
     """Raise the opposite-goal probability when 1-object local (0-handover) success exceeds this."""
     objects_initial: float = 1.0
     objects_final: float = 8.0
-    objects_step: float = 0.5
+    objects_schedule: str = "reference"
+    """Object-count rule (the fractional count is the chance of one more block).
+
+    ``"reference"`` (reference configs os_gap_num, num_28): below 2 objects, += ``objects_first_step``
+    (up to 2) when 1-object, 1-handover success > ``objects_first_threshold``; from 2 on,
+    += ``objects_step`` when the mean success over 0..``objects_max_handovers`` handovers at the
+    current count n = round(count) (the count most episodes have; why the step is 0.501, not 0.5)
+    > ``objects_threshold``. The mean is over the per-handover-count success rates of the bins
+    (n, h <= objects_max_handovers) that have episodes, and those bins together need ``min_episodes``.
+
+    ``"pooled"`` (ours before): += ``objects_step`` when the episodes with n = ceil(count) objects,
+    any handovers, pooled, succeed more often than ``objects_threshold`` (ours used objects_step 0.5)."""
+    objects_first_step: float = 0.1
+    """Reference schedule: object count step from 1 to 2."""
+    objects_first_threshold: float = 0.9
+    """Reference schedule: 1 -> 2 advances when 1-object, 1-handover success exceeds this."""
+    objects_step: float = 0.501
+    """Object count step (from 2 on in the reference schedule; every step in the pooled one)."""
     objects_threshold: float = 0.7
-    """Add objects when success over episodes with the current largest count exceeds this."""
+    """Add objects when success at the current count (see ``objects_schedule``) exceeds this."""
+    objects_max_handovers: int = 2
+    """Reference schedule: handover counts 0..this enter the mean success at the current count."""
     min_episodes: int = 200
     """Episodes a statistic needs (since the last change) before its rule may fire."""
     gap_jitter: float = 0.01
@@ -134,9 +192,13 @@ class CurriculumConfig:
         _check_range("CurriculumConfig", "opposite_final", self.opposite_final, self.opposite_initial, 1.0)
         _check_range("CurriculumConfig", "objects_initial", self.objects_initial, 1.0, 16.0)
         _check_range("CurriculumConfig", "objects_final", self.objects_final, self.objects_initial, 16.0)
-        for name in ("gap_step", "opposite_step", "objects_step"):
+        if self.objects_schedule not in ("reference", "pooled"):
+            raise ValueError(f"CurriculumConfig.objects_schedule must be 'reference' or 'pooled', got {self.objects_schedule!r}")
+        if not 0 <= self.objects_max_handovers <= 16:
+            raise ValueError(f"CurriculumConfig.objects_max_handovers must be in [0, 16], got {self.objects_max_handovers}")
+        for name in ("gap_step", "opposite_step", "objects_step", "objects_first_step"):
             _check_range("CurriculumConfig", name, getattr(self, name), 1e-6, 16.0)
-        for name in ("gap_threshold", "opposite_threshold", "objects_threshold"):
+        for name in ("gap_threshold", "opposite_threshold", "objects_threshold", "objects_first_threshold"):
             _check_range("CurriculumConfig", name, getattr(self, name), 0.0, 1.0)
         if self.min_episodes < 1:
             raise ValueError(f"CurriculumConfig.min_episodes must be >= 1, got {self.min_episodes}")

@@ -1,27 +1,19 @@
 """What episodes are drawn from: the configs turned into the reset kernel's parameters.
 
 ``kernels.reset`` draws every episode on the device from one :class:`~kernels.reset.EpisodeSampling`
-struct; this module builds it (slot grids, pitches, regions, the Panda's kinematics) from the
+struct; this module builds it (regions, spacing rules, air-goal rule, the Panda's kinematics) from the
 scene and task configs, once per env.
 """
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
 import warp as wp
 
-from kernels.reset import MAX_OBJECTS, MAX_SLOTS, EpisodeSampling
+from kernels.reset import AIR_PER_EPISODE, AIR_PER_OBJECT, FALLBACK_GOAL, FALLBACK_OBJECT, MAX_OBJECTS, EpisodeSampling
 from scenes.layout import resting_height
 from scenes.scene import READY_Q, SceneConfig
 
-from .config import EnvConfig, TaskConfig
-
-OBJECT_MARGIN = 0.005
-"""Clearance between the rotated footprints of two initial blocks [m]."""
-GOAL_MARGIN = 0.01
-"""Clearance between two goal blocks side by side (along y) [m]."""
+from .config import EnvConfig
 
 
 def block_extent(scene: SceneConfig) -> tuple[float, float, float]:
@@ -33,43 +25,6 @@ def block_extent(scene: SceneConfig) -> tuple[float, float, float]:
     return (s[2], s[0], s[1])
 
 
-def _grid(region: tuple[float, float], pitch: tuple[float, float]) -> tuple[int, int]:
-    # Centres span the region, so n points fit when (n - 1) * pitch <= extent.
-    cols = min(int(math.floor(region[0] / pitch[0] + 1e-6)) + 1, MAX_SLOTS)
-    rows = max(1, min(int(math.floor(region[1] / pitch[1] + 1e-6)) + 1, MAX_SLOTS // cols))
-    return cols, rows
-
-
-def object_slot_grid(scene: SceneConfig, task: TaskConfig) -> tuple[tuple[int, int], tuple[float, float]]:
-    """((cols, rows), (pitch_x, pitch_y)) of the initial-block grid on each table.
-
-    The pitch is the axis-aligned footprint of a block at any yaw in +-object_yaw_noise, plus
-    ``OBJECT_MARGIN``.
-    """
-    length, width, _ = block_extent(scene)
-    yaw = np.linspace(-task.object_yaw_noise, task.object_yaw_noise, 721)
-    fx = np.max(length * np.abs(np.cos(yaw)) + width * np.abs(np.sin(yaw)))
-    fy = np.max(length * np.abs(np.sin(yaw)) + width * np.abs(np.cos(yaw)))
-    pitch = (float(fx) + OBJECT_MARGIN, float(fy) + OBJECT_MARGIN)
-    grid = _grid(task.object_region, pitch)
-    if 2 * grid[0] * grid[1] < scene.max_objects:
-        raise ValueError(f"TaskConfig.object_region {task.object_region} holds {2 * grid[0] * grid[1]} blocks on two "
-                         f"tables at yaw noise {task.object_yaw_noise}; SceneConfig.max_objects is {scene.max_objects}")
-    return grid, pitch
-
-
-def goal_slot_grid(scene: SceneConfig, task: TaskConfig) -> tuple[tuple[int, int], tuple[float, float]]:
-    """((cols, rows), (pitch_x, pitch_y)) of the goal grid: blocks resting at two goals, long
-    side across the gap, never overlap (end to end in x, ``GOAL_MARGIN`` apart side by side)."""
-    length, width, _ = block_extent(scene)
-    pitch = (length, width + GOAL_MARGIN)
-    grid = _grid(task.goal_region[:2], pitch)
-    if 2 * grid[0] * grid[1] < scene.max_objects:
-        raise ValueError(f"TaskConfig.goal_region {task.goal_region} holds {2 * grid[0] * grid[1]} goals on two "
-                         f"tables; SceneConfig.max_objects is {scene.max_objects}")
-    return grid, pitch
-
-
 def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array, tcp_in_link7: wp.transform,
                      device=None) -> EpisodeSampling:
     """The reset kernel's parameters for ``config``; ``park_position`` (K,), ``dh`` (7,) and
@@ -77,21 +32,23 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     scene, task = config.scene, config.task
     if scene.max_objects > MAX_OBJECTS:
         raise ValueError(f"SceneConfig.max_objects must be <= {MAX_OBJECTS}, got {scene.max_objects}")
-    (ocols, orows), opitch = object_slot_grid(scene, task)
-    (gcols, grows), gpitch = goal_slot_grid(scene, task)
     p = EpisodeSampling()
     p.gap_jitter = config.curriculum.gap_jitter
     p.base_position_noise = task.base_position_noise
     p.base_yaw_noise = task.base_yaw_noise
+    p.object_yaw_flip = 1 if task.object_yaw == "flip" else 0
     p.object_yaw_noise = task.object_yaw_noise
+    p.air_goal_rule = AIR_PER_EPISODE if task.air_goal_rule == "episode" else AIR_PER_OBJECT
     p.air_goal_prob = task.air_goal_prob
+    p.air_goal_max_objects = task.air_goal_max_objects
     p.start_in_hand_prob = task.start_in_hand_prob
-    p.object_grid = wp.vec2i(ocols, orows)
-    p.object_pitch = wp.vec2(*opitch)
     p.object_region = wp.vec2(*task.object_region)
-    p.goal_grid = wp.vec2i(gcols, grows)
-    p.goal_pitch = wp.vec2(*gpitch)
+    p.object_spacing = wp.vec2(*task.object_spacing)
     p.goal_region = wp.vec3(*task.goal_region)
+    p.goal_spacing = wp.vec2(*task.goal_spacing)
+    p.placement_tries = task.placement_tries
+    p.placement_restarts = task.placement_restarts
+    p.placement_fallbacks = wp.zeros(2, dtype=wp.int32, device=device)
     p.table_width = scene.table_size[0]
     p.table_top = scene.table_top
     p.rest_height = resting_height(scene.object_size)
@@ -102,3 +59,9 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     p.dh = dh
     p.tcp_in_link7 = tcp_in_link7
     return p
+
+
+def placement_fallbacks(sampling: EpisodeSampling) -> dict[str, int]:
+    """{"goals": n, "objects": n}: goals and initial blocks kept without the spacing rule so far."""
+    counts = sampling.placement_fallbacks.numpy()
+    return {"goals": int(counts[FALLBACK_GOAL]), "objects": int(counts[FALLBACK_OBJECT])}

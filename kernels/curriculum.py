@@ -62,9 +62,19 @@ def accumulate_episode_stats_kernel(
     wp.atomic_add(stats, n, h, 1, 1.0)
 
 
+RATE_EPS = 1.0e-6
+"""A success rate must exceed its threshold by more than this (float32 rounding of exact ties)."""
+
+OBJECTS_REFERENCE = wp.constant(0)
+"""``CurriculumRules.objects_schedule``: the reference code's object-count rule."""
+OBJECTS_POOLED = wp.constant(1)
+"""``CurriculumRules.objects_schedule``: success pooled over handover counts at ceil(count)."""
+
+
 @wp.func
 def rule_fires(successes: float, episodes: float, min_episodes: float, threshold: float, value: float, final: float) -> bool:
-    return episodes >= min_episodes and successes > threshold * episodes and value < final
+    """``episodes`` >= ``min_episodes``, success rate > ``threshold`` and ``value`` below ``final``."""
+    return episodes >= min_episodes and successes / wp.max(episodes, 1.0) > threshold + RATE_EPS and value < final
 
 
 @wp.struct
@@ -77,10 +87,49 @@ class CurriculumRules:
     opposite_step: float
     opposite_final: float
     opposite_threshold: float
+    objects_schedule: int  # OBJECTS_REFERENCE or OBJECTS_POOLED
+    objects_first_step: float  # reference: step below 2 objects
+    objects_first_threshold: float  # reference: 1-object, 1-handover success threshold below 2 objects
     objects_step: float
     objects_final: float
     objects_threshold: float
+    objects_max_handovers: int  # reference: handover counts 0..this enter the mean
     min_episodes: float
+
+
+@wp.func
+def advance_objects(r: CurriculumRules, objects: float, stats: wp.array3d[wp.float32]) -> float:
+    """The new object count (``objects`` when no rule fires); see ``CurriculumConfig.objects_schedule``."""
+    K = stats.shape[0] - 1
+    if r.objects_schedule == OBJECTS_POOLED:
+        n = wp.clamp(int(wp.ceil(objects - COUNT_EPS)), 0, K)
+        successes = float(0.0)
+        episodes = float(0.0)
+        for h in range(stats.shape[1]):
+            successes += stats[n, h, 0]
+            episodes += stats[n, h, 1]
+        if rule_fires(successes, episodes, r.min_episodes, r.objects_threshold, objects, r.objects_final):
+            return wp.min(objects + r.objects_step, r.objects_final)
+        return objects
+    if objects < 2.0 - COUNT_EPS and K >= 1 and stats.shape[1] > 1:
+        final = wp.min(2.0, r.objects_final)
+        if rule_fires(stats[1, 1, 0], stats[1, 1, 1], r.min_episodes, r.objects_first_threshold, objects, final):
+            return wp.min(objects + r.objects_first_step, final)
+        return objects
+    n = wp.clamp(int(wp.floor(objects + 0.5)), 0, K)
+    rate_sum = float(0.0)
+    bins = float(0.0)
+    episodes = float(0.0)
+    for h in range(wp.min(r.objects_max_handovers, stats.shape[1] - 1) + 1):
+        e = stats[n, h, 1]
+        if e > 0.0:
+            rate_sum += stats[n, h, 0] / e
+            bins += 1.0
+            episodes += e
+    mean = rate_sum / wp.max(bins, 1.0)
+    if rule_fires(mean, 1.0, 1.0, r.objects_threshold, objects, r.objects_final) and episodes >= r.min_episodes:
+        return wp.min(objects + r.objects_step, r.objects_final)
+    return objects
 
 
 @wp.kernel
@@ -93,10 +142,10 @@ def advance_curriculum_kernel(
     """One thread: apply at most one curriculum rule (opposite, gap, objects) and reset the window.
 
     Opposite-goal probability += step when 1-object, 0-handover success > its threshold;
-    gap += step when 2-object, 1-handover success > its threshold; object count += step when
-    the episodes with n = ceil(object count) objects (any handovers) succeed more often than
-    its threshold. Each rule needs ``min_episodes`` episodes in its statistic; values are
-    clamped to their final values, and a value at its final value never fires.
+    gap += step when 2-object, 1-handover success > its threshold; object count by
+    ``r.objects_schedule`` (:func:`advance_objects`). "Success > threshold" means the rate exceeds
+    it by more than ``RATE_EPS``. Each rule needs ``min_episodes`` episodes in its statistic; values
+    are clamped to their final values, and a value at its final value never fires.
     """
     gap = curriculum[CURRICULUM_GAP]
     opposite = curriculum[CURRICULUM_OPPOSITE]
@@ -109,14 +158,9 @@ def advance_curriculum_kernel(
         curriculum[CURRICULUM_GAP] = wp.min(gap + r.gap_step, r.gap_final)
         changed = True
     else:
-        n = wp.clamp(int(wp.ceil(objects - COUNT_EPS)), 0, stats.shape[0] - 1)
-        successes = float(0.0)
-        episodes = float(0.0)
-        for h in range(stats.shape[1]):
-            successes += stats[n, h, 0]
-            episodes += stats[n, h, 1]
-        if rule_fires(successes, episodes, r.min_episodes, r.objects_threshold, objects, r.objects_final):
-            curriculum[CURRICULUM_OBJECTS] = wp.min(objects + r.objects_step, r.objects_final)
+        new_objects = advance_objects(r, objects, stats)
+        if new_objects != objects:
+            curriculum[CURRICULUM_OBJECTS] = new_objects
             changed = True
     if changed:
         for i in range(stats.shape[0]):

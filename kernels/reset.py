@@ -3,11 +3,10 @@
 One thread per reset world draws a whole episode from ``wp.rand_init(seed, episode_index * N + w)``,
 so world ``w``'s ``k``-th episode depends only on (seed, w, k) and the curriculum values.
 
-Blocks and goals are placed on a per-table slot grid of ``cols x rows`` slots: distinct
-random slots, then positions spread uniformly over the region with the occupied rows at
-least one row pitch apart in y and the blocks of one row at least one column pitch apart in
-x (uniform spacings, see :func:`spaced_offset`). Pitches are rotated block footprints, so
-resting blocks never overlap; a single block is uniform over the whole region.
+Blocks and goals are uniform over their region on each table, redrawn until they are spaced
+from the others of their table: |dx| > sx or |dy| > sy for every other one (the reference
+code's rule, ``TaskConfig.goal_spacing``/``object_spacing``), with a bounded number of tries,
+table restarts and a recorded fallback (``EpisodeSampling.placement_fallbacks``).
 """
 
 from __future__ import annotations
@@ -20,80 +19,84 @@ from kernels.layout import arm_base_transform, region_centre_x
 from scenes.layout import ARM_COORDS, ARM_JOINTS, FINGER_JOINTS, FINGER_Q, NUM_ARMS
 
 MAX_OBJECTS = 16
-"""Largest SceneConfig.max_objects (size of the per-thread slot lists)."""
-MAX_SLOTS = 30
-"""Slots per table grid (bits of an int32 occupancy mask)."""
+"""Largest SceneConfig.max_objects (size of the per-thread lists)."""
 ivec16 = wp.types.vector(length=MAX_OBJECTS, dtype=wp.int32)
 fvec16 = wp.types.vector(length=MAX_OBJECTS, dtype=wp.float32)
 
-
-@wp.func
-def popcount(bits: int) -> int:
-    c = int(0)
-    for i in range(MAX_SLOTS):
-        c += (bits >> i) & 1
-    return c
-
-
-@wp.func
-def pick_free_slot(u: float, occupied: int, slots: int) -> int:
-    """The free slot (bit clear in ``occupied``) of rank floor(u * free slots), u in [0, 1)."""
-    free = slots - popcount(occupied)
-    r = wp.min(int(u * float(free)), free - 1)
-    chosen = int(-1)
-    seen = int(0)
-    for s in range(slots):
-        if ((occupied >> s) & 1) == 0:
-            if seen == r and chosen < 0:
-                chosen = s
-            seen += 1
-    return chosen
-
-
-@wp.func
-def spaced_offset(stream: wp.uint32, count: int, rank: int, extent: float, pitch: float) -> float:
-    """Offset from the region centre of the ``rank``-th of ``count`` points spread uniformly
-    over ``extent`` with neighbours at least ``pitch`` apart (exponential spacings of a
-    stream shared by all ``count`` points)."""
-    s = stream
-    total = float(0.0)
-    prefix = float(0.0)
-    for j in range(count + 1):
-        e = -wp.log(1.0 - wp.randf(s))
-        total += e
-        if j <= rank:
-            prefix += e
-    slack = wp.max(extent - float(count - 1) * pitch, 0.0)
-    return -0.5 * extent + float(rank) * pitch + slack * prefix / wp.max(total, 1.0e-12)
-
-
-@wp.func
-def slot_offset(occupied: int, slot: int, cols: int, rows: int, pitch: wp.vec2, extent: wp.vec2, stream_seed: int) -> wp.vec2:
-    """(x, y) offset from the table centre of the block in ``slot`` of one table's grid."""
-    row = slot // cols
-    col = slot - row * cols
-    row_mask = (1 << cols) - 1
-    rows_used = int(0)
-    row_rank = int(0)
-    for r in range(rows):
-        if ((occupied >> (r * cols)) & row_mask) != 0:
-            if r < row:
-                row_rank += 1
-            rows_used += 1
-    bits = (occupied >> (row * cols)) & row_mask
-    x = spaced_offset(wp.rand_init(stream_seed, row), popcount(bits), popcount(bits & ((1 << col) - 1)), extent[0], pitch[0])
-    y = spaced_offset(wp.rand_init(stream_seed, rows), rows_used, row_rank, extent[1], pitch[1])
-    return wp.vec2(x, y)
+AIR_PER_EPISODE = wp.constant(0)
+"""``EpisodeSampling.air_goal_rule``: reference, air goals decided once per episode."""
+AIR_PER_OBJECT = wp.constant(1)
+"""``EpisodeSampling.air_goal_rule``: every local goal draws "air"; the first per table takes it."""
+FALLBACK_GOAL = wp.constant(0)
+FALLBACK_OBJECT = wp.constant(1)
+"""Slots of ``EpisodeSampling.placement_fallbacks``."""
 
 
 @wp.func
 def symmetric(u: float, half_range: float) -> float:
     """Map u in [0, 1) to [-half_range, half_range).
 
-    Draws stay in the kernel: a wp.func gets the RNG state by value, so draws inside it
-    would not advance the caller's state (every call would repeat the same number).
+    Draws stay in the kernel or in a func that owns its stream: a wp.func gets the RNG state by
+    value, so draws inside it would not advance the caller's state.
     """
     return half_range * (2.0 * u - 1.0)
+
+
+@wp.func
+def separation(c: wp.vec2, xs: fvec16, ys: fvec16, tables: ivec16, count: int, table: int, spacing: wp.vec2) -> float:
+    """min over the first ``count`` points on ``table`` of max(|dx| / sx, |dy| / sy); > 1: spaced (1e6 if none)."""
+    s = float(1.0e6)
+    for j in range(count):
+        if tables[j] == table:
+            s = wp.min(s, wp.max(wp.abs(c[0] - xs[j]) / spacing[0], wp.abs(c[1] - ys[j]) / spacing[1]))
+    return s
+
+
+@wp.func
+def draw_spaced(stream: wp.uint32, xs: fvec16, ys: fvec16, tables: ivec16, count: int, table: int, extent: wp.vec2,
+                spacing: wp.vec2, tries: int) -> wp.vec3:
+    """(x, y, separation) of the first of ``tries`` candidates uniform over ``extent`` (offsets from the
+    region centre) that is spaced from the points on ``table``, else the best candidate seen."""
+    state = stream
+    best = wp.vec3(0.0, 0.0, -1.0)
+    for i in range(tries):
+        x = symmetric(wp.randf(state), 0.5 * extent[0])
+        y = symmetric(wp.randf(state), 0.5 * extent[1])
+        sep = separation(wp.vec2(x, y), xs, ys, tables, count, table, spacing)
+        if sep > best[2]:
+            best = wp.vec3(x, y, sep)
+        if sep > 1.0:
+            break
+    return best
+
+
+@wp.func
+def replace_table(stream: wp.uint32, xs: fvec16, ys: fvec16, tables: ivec16, k: int, table: int, extent: wp.vec2,
+                  spacing: wp.vec2, tries: int):
+    """Redraw, in order, the points 0..k-1 on ``table`` and point k there, each spaced from the ones
+    redrawn before it. Returns (xs, ys, tables, 1) when all were spaced (point k on ``table``), else
+    the inputs unchanged and 0."""
+    new_tables = tables
+    for j in range(k):
+        if tables[j] == table:
+            new_tables[j] = -1
+    new_tables[k] = -1
+    new_xs = xs
+    new_ys = ys
+    ok = int(1)
+    for j in range(k + 1):
+        if ok == 1 and (j == k or tables[j] == table):
+            c = draw_spaced(wp.uint32(wp.rand_init(int(stream), j)), new_xs, new_ys, new_tables, k + 1, table,
+                            extent, spacing, tries)
+            if c[2] > 1.0:
+                new_xs[j] = c[0]
+                new_ys[j] = c[1]
+                new_tables[j] = table
+            else:
+                ok = 0
+    if ok == 1:
+        return new_xs, new_ys, new_tables, 1
+    return xs, ys, tables, 0
 
 
 @wp.struct
@@ -103,15 +106,19 @@ class EpisodeSampling:
     gap_jitter: float  # each world's gap = curriculum gap + U(0, gap_jitter) [m]
     base_position_noise: float  # base offset (forward, left) uniform in +-this [m]
     base_yaw_noise: float  # [rad]
+    object_yaw_flip: int  # 1: block yaw 0 or pi; 0: uniform in +-object_yaw_noise
     object_yaw_noise: float  # [rad]
+    air_goal_rule: int  # AIR_PER_EPISODE or AIR_PER_OBJECT
     air_goal_prob: float
+    air_goal_max_objects: int  # AIR_PER_EPISODE: no air goal with more blocks than this
     start_in_hand_prob: float
-    object_grid: wp.vec2i  # (cols, rows) per table
-    object_pitch: wp.vec2  # (x, y) [m]
     object_region: wp.vec2  # (x, y) extent of block centres [m]
-    goal_grid: wp.vec2i
-    goal_pitch: wp.vec2
+    object_spacing: wp.vec2  # (sx, sy): blocks of one table |dx| > sx or |dy| > sy apart [m]
     goal_region: wp.vec3  # (x, y) extent and air height range [m]
+    goal_spacing: wp.vec2  # (sx, sy) for the goals of one table [m]
+    placement_tries: int  # candidates per point before a table restarts
+    placement_restarts: int  # redraws of a table's points before the other table is tried
+    placement_fallbacks: wp.array[wp.int32]  # (2,) FALLBACK_* counts of points kept unspaced (atomic, cumulative)
     table_width: float
     table_top: float
     rest_height: float  # resting block centre above the table top [m]
@@ -121,6 +128,39 @@ class EpisodeSampling:
     ready_q: wp.array[wp.float32]  # (ARM_COORDS - 1,) READY_Q: 7 arm angles, finger coordinate
     dh: wp.array[wp.vec3]  # (7,) modified DH rows
     tcp_in_link7: wp.transform
+
+
+@wp.func
+def place_spaced(stream: int, xs: fvec16, ys: fvec16, tables: ivec16, k: int, table: int, extent: wp.vec2,
+                 spacing: wp.vec2, tries: int, restarts: int):
+    """Place point k by the spacing rule: up to ``tries`` candidates on ``table``; then up to
+    ``restarts`` redraws of all of that table's points (:func:`replace_table`); then ``tries`` on the
+    other table; else the best first candidate, unspaced.
+
+    Returns (xs, ys, tables, table used, 1 if spaced else 0); points of a restarted table move too.
+    """
+    c = draw_spaced(wp.rand_init(stream, k), xs, ys, tables, k, table, extent, spacing, tries)
+    if c[2] > 1.0:
+        xs[k] = c[0]
+        ys[k] = c[1]
+        tables[k] = table
+        return xs, ys, tables, table, 1
+    for r in range(restarts):
+        nx, ny, nt, ok = replace_table(wp.rand_init(stream, (r + 2) * MAX_OBJECTS + k), xs, ys, tables, k, table,
+                                       extent, spacing, tries)
+        if ok == 1:
+            return nx, ny, nt, table, 1
+    other = 1 - table
+    c2 = draw_spaced(wp.rand_init(stream, MAX_OBJECTS + k), xs, ys, tables, k, other, extent, spacing, tries)
+    if c2[2] > 1.0:
+        xs[k] = c2[0]
+        ys[k] = c2[1]
+        tables[k] = other
+        return xs, ys, tables, other, 1
+    xs[k] = c[0]
+    ys[k] = c[1]
+    tables[k] = table
+    return xs, ys, tables, table, 0
 
 
 @wp.kernel
@@ -147,7 +187,13 @@ def sample_episodes_kernel(
     joint_qd: wp.array[wp.float32],  # model dofs (state)
     joint_target_q: wp.array[wp.float32],  # model coordinates (control)
 ):
-    """One thread per world: draw a new episode for a reset world and write its start state."""
+    """One thread per world: draw a new episode for a reset world and write its start state.
+
+    Start table of each block: a fair coin; goal table: the other one with the opposite-goal
+    probability. Blocks, then goals, are placed one by one by the spacing rule
+    (:func:`place_spaced`; a table that cannot take one more moves it to the other table). Then the
+    air goals (``air_goal_rule``) and yaws.
+    """
     w = wp.tid()
     if reset_mask[w] == 0:
         return
@@ -165,46 +211,63 @@ def sample_episodes_kernel(
         n += 1
     n = wp.clamp(n, 1, K)
     in_hand = wp.randf(state) < p.start_in_hand_prob
-    object_slots = p.object_grid[0] * p.object_grid[1]
-    goal_slots = p.goal_grid[0] * p.goal_grid[1]
+    object_stream = wp.randi(state)
+    goal_stream = wp.randi(state)
 
-    # Tables and distinct slots (bit masks per table), then positions from the final masks.
-    object_mask = wp.vec2i(0, 0)
-    goal_mask = wp.vec2i(0, 0)
-    start_slot = ivec16()
-    goal_slot = ivec16()
-    air_height = fvec16()
-    air_used = wp.vec2i(0, 0)
-    handovers = int(0)
+    # Tables, then spaced positions (offsets from the region centres) table by table.
+    ox = fvec16()
+    oy = fvec16()
+    ot = ivec16()
+    gx = fvec16()
+    gy = fvec16()
+    gt = ivec16()
+    opposite = ivec16()
+    for k in range(MAX_OBJECTS):
+        ot[k] = -1
+        gt[k] = -1
     for k in range(n):
         t = wp.randi(state, 0, 2)
+        opposite[k] = wp.where(wp.randf(state) < curriculum[CURRICULUM_OPPOSITE], 1, 0)
         if in_hand and k == 0:
-            start_slot[k] = -1
+            ot[k] = -2  # in the hand of arm t: outside every table's spacing check
+            object_table[w, k] = t
         else:
-            if popcount(object_mask[t]) >= object_slots:
-                t = 1 - t
-            s = pick_free_slot(wp.randf(state), object_mask[t], object_slots)
-            object_mask[t] = object_mask[t] | (1 << s)
-            start_slot[k] = s
-        g = wp.where(wp.randf(state) < curriculum[CURRICULUM_OPPOSITE], 1 - t, t)
-        if popcount(goal_mask[g]) >= goal_slots:
-            g = 1 - g
-        s = pick_free_slot(wp.randf(state), goal_mask[g], goal_slots)
-        goal_mask[g] = goal_mask[g] | (1 << s)
-        goal_slot[k] = s
-        # At most one goal in the air per table: its arm must still hold the block at the end.
-        air = wp.randf(state) < p.air_goal_prob and g == t and air_used[g] == 0
-        height = p.goal_region[2] * wp.randf(state)
-        air_height[k] = wp.where(air, height, 0.0)
-        air_used[g] = air_used[g] + wp.where(air, 1, 0)
-        handovers += wp.where(g != t, 1, 0)
-        object_table[w, k] = t
+            ox, oy, ot, t_used, spaced = place_spaced(object_stream, ox, oy, ot, k, t, p.object_region,
+                                                      p.object_spacing, p.placement_tries, p.placement_restarts)
+            object_table[w, k] = t_used
+            if spaced == 0:
+                wp.atomic_add(p.placement_fallbacks, FALLBACK_OBJECT, 1)
+    handovers = int(0)
+    goal_xy = wp.vec2(p.goal_region[0], p.goal_region[1])
+    for k in range(n):
+        t = object_table[w, k]
+        g = wp.where(opposite[k] == 1, 1 - t, t)
+        gx, gy, gt, g_used, spaced = place_spaced(goal_stream, gx, gy, gt, k, g, goal_xy, p.goal_spacing,
+                                                  p.placement_tries, p.placement_restarts)
+        g = g_used
+        if spaced == 0:
+            wp.atomic_add(p.placement_fallbacks, FALLBACK_GOAL, 1)
         goal_table[w, k] = g
+        handovers += wp.where(g != t, 1, 0)
     num_objects[w] = n
     num_handovers[w] = handovers
 
-    object_streams = wp.vec2i(wp.randi(state), wp.randi(state))
-    goal_streams = wp.vec2i(wp.randi(state), wp.randi(state))
+    # Air goals: at most one per table (its arm must still hold the block at the end).
+    air_height = fvec16()
+    air_used = wp.vec2i(0, 0)
+    air_episode = wp.randf(state) < p.air_goal_prob
+    eligible = handovers == 0 and n <= p.air_goal_max_objects
+    for k in range(n):
+        g = goal_table[w, k]
+        draw = wp.randf(state) < p.air_goal_prob
+        height = p.goal_region[2] * wp.randf(state)
+        if p.air_goal_rule == AIR_PER_EPISODE:
+            air = air_episode and eligible and air_used[g] == 0
+        else:
+            air = draw and g == object_table[w, k] and air_used[g] == 0
+        air_height[k] = wp.where(air, height, 0.0)
+        air_used[g] = air_used[g] + wp.where(air, 1, 0)
+
     rest_z = p.table_top + p.rest_height
     for k in range(K):
         q = object_q_start[w, k]
@@ -221,9 +284,9 @@ def sample_episodes_kernel(
         else:
             object_active[w, k] = 1
             t = object_table[w, k]
-            base = arm_base_transform(t, gap, p.table_width, p.table_top, p.arm_mount, base_offset[w, t])
-            region_x = region_centre_x(t, gap, p.table_width)
-            if start_slot[k] < 0:
+            yaw_draw = wp.randf(state)
+            if in_hand and k == 0:
+                base = arm_base_transform(t, gap, p.table_width, p.table_top, p.arm_mount, base_offset[w, t])
                 q7 = vec7()
                 for i in range(7):
                     q7[i] = p.ready_q[i]
@@ -232,15 +295,13 @@ def sample_episodes_kernel(
                 # Body x along the TCP x (across the gap), body z up: a half turn about the TCP x.
                 rot = wp.transform_get_rotation(tcp) * wp.quat(1.0, 0.0, 0.0, 0.0)
             else:
-                xy = slot_offset(object_mask[t], start_slot[k], p.object_grid[0], p.object_grid[1], p.object_pitch,
-                                 p.object_region, object_streams[t])
-                pos = wp.vec3(region_x + xy[0], xy[1], rest_z)
-                rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), symmetric(wp.randf(state), p.object_yaw_noise))
+                pos = wp.vec3(region_centre_x(t, gap, p.table_width) + ox[k], oy[k], rest_z)
+                yaw = wp.where(yaw_draw < 0.5, 0.0, wp.PI)
+                if p.object_yaw_flip == 0:
+                    yaw = symmetric(yaw_draw, p.object_yaw_noise)
+                rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw)
             g = goal_table[w, k]
-            goal_x = region_centre_x(g, gap, p.table_width)
-            gxy = slot_offset(goal_mask[g], goal_slot[k], p.goal_grid[0], p.goal_grid[1], p.goal_pitch,
-                              wp.vec2(p.goal_region[0], p.goal_region[1]), goal_streams[g])
-            goals[w, k] = wp.vec3(goal_x + gxy[0], gxy[1], rest_z + air_height[k])
+            goals[w, k] = wp.vec3(region_centre_x(g, gap, p.table_width) + gx[k], gy[k], rest_z + air_height[k])
         for i in range(3):
             joint_q[q + i] = pos[i]
         for i in range(4):
