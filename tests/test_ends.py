@@ -16,9 +16,9 @@ import torch
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.spaces import ACTION_DIM
 from bimanual_newton.vecenv import RslRlVecEnv
-from kernels.task import END_FELL, END_IDLE, END_NONE, END_NONFINITE, END_REASONS, END_SUCCESS, END_TABLE_HIT, END_TIME_LIMIT
+from kernels.task import END_FELL, END_IDLE, END_NONE, END_NONFINITE, END_REASONS, END_SUCCESS, END_TIME_LIMIT
 
-from .env_access import env_array, read, write
+from .env_access import read, write
 
 N = 2
 AFTER_SUCCESS = 3

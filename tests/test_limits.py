@@ -16,7 +16,6 @@ import warp as wp
 from bimanual_newton import EnvConfig, TaskConfig, make_env
 from bimanual_newton.arm_ik import ArmIK
 from bimanual_newton.sim import SimConfig
-from bimanual_newton.spaces import ACTION_DIM
 
 from .env_access import read
 from .helpers import down_targets
