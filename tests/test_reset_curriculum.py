@@ -60,6 +60,7 @@ class Harness:
         sampling = episodes.episode_sampling(EnvConfig(scene=SCENE, task=task or TaskConfig()),
                                              park_position=sim.park_position, dh=self.ik.dh,
                                              tcp_in_link7=self.ik.tcp_in_link7, device=dev)
+        self.sampling = sampling
         reset.sample_episodes(
             reset_mask=mask, seed=seed, episode_index=self.episode_index,
             curriculum=wp.array(curriculum, dtype=wp.float32, device=dev), sampling=sampling,
@@ -117,24 +118,76 @@ def yaw_of(quat):
 
 
 # --- goal statistics -------------------------------------------------------------------
+def spaced(xy, table, n, spacing):
+    """Pairs (i, j) of the first n points on one table that break |dx| > sx or |dy| > sy."""
+    bad = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            if table[i] == table[j] and table[i] >= 0:
+                d = np.abs(xy[i] - xy[j])
+                if not (d[0] > spacing[0] or d[1] > spacing[1]):
+                    bad.append((i, j, tuple(d)))
+    return bad
+
+
 @pytest.mark.parametrize("p", [0.2, 0.8])
-def test_opposite_and_air_goal_fractions(harness, p):
-    """Opposite goals with probability p; each table with m local goals has one goal in the air
-    with probability 1 - (1 - q)^m (each local goal draws "air" with q, the first one takes it)
-    and never two."""
+def test_opposite_goal_fraction(harness, p):
+    """Opposite goals with probability p (3 blocks: the spacing rule never moves a goal's table)."""
     opposite = trials = 0
-    tables_with_air = np.zeros(4, int)  # by number m of local goals on the table
-    tables = np.zeros(4, int)
     for _ in range(8):  # 8 resets x 256 worlds x 3 objects = 6144 goals
         r = harness.reset(curriculum=(0.1, p, 3.0))
         assert (r["num_objects"] == 3).all()
         active = r["object_active"] == 1
         handover = (r["goal_table"] != r["object_table"]) & active
-        in_air = r["goals"][..., 2] > REST_Z + 1e-6
         assert np.allclose(r["goals"][handover][:, 2], REST_Z), "handover goals rest on the table"
         assert (r["num_handovers"] == handover.sum(1)).all()
         opposite += handover.sum()
         trials += active.sum()
+    assert within_band(opposite, trials, p), (opposite, trials, p)
+
+
+def test_air_goals_per_episode(harness):
+    """Reference rule (TaskConfig.air_goal_rule="episode"): an episode with no handover goal and at
+    most 2 blocks lifts goals with probability air_goal_prob, then exactly one per table that has
+    goals (its lowest-numbered); none with a handover goal, none with 3 or more blocks."""
+    q = TaskConfig().air_goal_prob
+    eligible = with_air = 0
+    for count, opposite in ((1.0, 0.2), (1.5, 0.5), (2.0, 0.2), (2.5, 0.5), (3.0, 0.0), (8.0, 0.0)):
+        for _ in range(3):
+            r = harness.reset(curriculum=(0.1, opposite, count))
+            active = r["object_active"] == 1
+            air = active & (r["goals"][..., 2] > REST_Z + 1e-6)
+            n, h = r["num_objects"], r["num_handovers"]
+            ok = (h == 0) & (n <= 2)
+            assert not air[~ok].any(), "air goal in an episode with a handover goal or 3+ blocks"
+            lifted = air.any(1)
+            for t in range(2):
+                on_t = active & (r["goal_table"] == t)
+                per_table = (air & on_t).sum(1)
+                assert per_table.max() <= 1, "two air goals on one table"
+                # In an air episode every table with goals lifts exactly its first goal.
+                has = on_t.any(1)
+                assert (per_table[lifted & has] == 1).all()
+                first = np.argmax(on_t, axis=1)
+                assert air[np.arange(N), first][lifted & has].all()
+            eligible += ok.sum()
+            with_air += lifted.sum()
+    assert eligible > 1000
+    assert within_band(with_air, eligible, q), (with_air, eligible, q)
+
+
+def test_air_goals_per_object_option(harness):
+    """Named old rule (air_goal_rule="object"): each table with m local goals has one air goal
+    with probability 1 - (1 - q)^m and never two; any block count."""
+    task = replace(TaskConfig(), air_goal_rule="object")
+    tables_with_air = np.zeros(4, int)
+    tables = np.zeros(4, int)
+    for _ in range(6):
+        r = harness.reset(curriculum=(0.1, 0.2, 3.0), task=task)
+        active = r["object_active"] == 1
+        handover = (r["goal_table"] != r["object_table"]) & active
+        in_air = r["goals"][..., 2] > REST_Z + 1e-6
+        assert not (in_air & handover).any()
         for t in range(2):
             local = active & ~handover & (r["goal_table"] == t)
             air = (local & in_air).sum(1)
@@ -142,11 +195,52 @@ def test_opposite_and_air_goal_fractions(harness, p):
             m = local.sum(1)
             np.add.at(tables, m, 1)
             np.add.at(tables_with_air, m, air)
-    assert within_band(opposite, trials, p), (opposite, trials, p)
-    q = TaskConfig().air_goal_prob
+    q = task.air_goal_prob
     for m in range(1, 4):
         if tables[m]:
             assert within_band(tables_with_air[m], tables[m], 1 - (1 - q) ** m), (m, tables_with_air[m], tables[m])
+
+
+@pytest.mark.parametrize("opposite", [0.2, 0.5, 0.8])
+def test_spacing_rule_goals_and_blocks(scene, opposite):
+    """At 8 blocks every goal is |dx| > 0.24 or |dy| > 0.08 m from every other goal on its table,
+    and so is every initial block; no placement ever falls back to an unspaced candidate."""
+    task = TaskConfig()
+    h = Harness(scene)
+    sampling = None
+    for i in range(4):
+        r = h.reset(curriculum=(0.3, opposite, 8.0), task=task, seed=11)
+        sampling = h.sampling
+        for w in range(N):
+            n = r["num_objects"][w]
+            assert n == 8
+            bad_goals = spaced(r["goals"][w, :, :2], r["goal_table"][w], n, task.goal_spacing)
+            bad_blocks = spaced(r["pose"][w, :, :2], r["object_table"][w], n, task.object_spacing)
+            assert not bad_goals, (i, w, bad_goals)
+            assert not bad_blocks, (i, w, bad_blocks)
+        assert episodes.placement_fallbacks(sampling) == {"goals": 0, "objects": 0}
+
+
+def test_spacing_rule_fallback_is_counted(harness):
+    """A rule that cannot hold (4 blocks, spacing wider than the region, no restarts) falls back and counts it."""
+    task = replace(TaskConfig(), goal_spacing=(0.5, 0.5), object_spacing=(0.5, 0.5), placement_tries=3,
+                   placement_restarts=0)
+    r = harness.reset(curriculum=(0.1, 0.5, 4.0), task=task)
+    counts = episodes.placement_fallbacks(harness.sampling)
+    assert counts["goals"] == N * 2 and counts["objects"] == N * 2, counts  # 2 per table fit only one each
+    assert (r["num_objects"] == 4).all()
+
+
+def test_block_yaw_is_zero_or_pi(harness):
+    """Default (object_yaw="flip"): yaw 0 or pi, each about half the time; "noise" keeps the old +-range."""
+    yaws = np.concatenate([yaw_of(harness.reset(curriculum=(0.1, 0.5, 4.0))["pose"][:, :4, 3:7]).ravel()
+                           for _ in range(2)])
+    flipped = np.abs(np.abs(yaws) - math.pi) < 1e-4
+    assert (flipped | (np.abs(yaws) < 1e-4)).all(), yaws[~flipped][:8]
+    assert within_band(flipped.sum(), yaws.size, 0.5)
+    task = replace(TaskConfig(), object_yaw="noise", object_spacing=(0.24, 0.1))
+    yaws = yaw_of(harness.reset(curriculum=(0.1, 0.5, 4.0), task=task)["pose"][:, :4, 3:7])
+    assert (np.abs(yaws) <= task.object_yaw_noise + 1e-5).all() and np.abs(yaws).max() > 0.5 * task.object_yaw_noise
 
 
 def test_object_count_distribution(harness):
@@ -162,8 +256,8 @@ def test_draws_are_independent(harness):
     """Start tables are fair coins, independent between objects; arms and blocks get their own draws."""
     tables, offsets, yaws = [], [], []
     for _ in range(4):
-        r = harness.reset(curriculum=(0.1, 0.5, 8.0))  # 8 blocks: no table is ever full (12 slots)
-        tables.append(r["object_table"])
+        r = harness.reset(curriculum=(0.1, 0.5, 4.0))  # 4 blocks: the spacing rule never moves a block's table
+        tables.append(r["object_table"][:, :4])
         offsets.append(r["base_offset"].reshape(N, 6))
         yaws.append(yaw_of(r["pose"][..., 3:7]))
     t, off, yaw = np.concatenate(tables), np.concatenate(offsets), np.concatenate(yaws)
@@ -226,7 +320,7 @@ def test_block_and_goal_geometry(harness, count):
             assert (np.abs(dx) <= 0.5 * task.object_region[0] + 1e-5).all() and (np.abs(pose[:n, 1]) <= 0.5 * task.object_region[1] + 1e-5).all()
             assert np.allclose(pose[:n, 2], REST_Z) and np.allclose(pose[:n, 3:5], 0.0)
             yaw = yaw_of(pose[:n, 3:7])
-            assert (np.abs(yaw) <= task.object_yaw_noise + 1e-5).all()
+            assert (np.minimum(np.abs(yaw), np.abs(np.abs(yaw) - math.pi)) < 1e-4).all()
             gdx = goal[:n, 0] - table_x(g[:n], gap[w])
             assert (np.abs(gdx) <= 0.5 * task.goal_region[0] + 1e-5).all() and (np.abs(goal[:n, 1]) <= 0.5 * task.goal_region[1] + 1e-5).all()
             assert ((goal[:n, 2] >= REST_Z - 1e-6) & (goal[:n, 2] <= REST_Z + task.goal_region[2] + 1e-6)).all()
@@ -236,7 +330,7 @@ def test_block_and_goal_geometry(harness, count):
                         assert not rectangles_overlap(pose[i, :2], yaw[i], pose[j, :2], yaw[j]), (w, i, j)
                     if g[i] == g[j]:  # goal blocks (long side across the gap) could rest at both
                         d = np.abs(goal[i, :2] - goal[j, :2])
-                        assert d[0] >= L - 1e-5 or d[1] >= W + episodes.GOAL_MARGIN - 1e-5, (w, i, j, d)
+                        assert d[0] >= L - 1e-5 or d[1] >= W - 1e-5, (w, i, j, d)
         q, qd, tq = r["joint_q"], r["joint_qd"], r["joint_target_q"]
         arm_q = q[idx.arm_q_start.numpy()[..., None] + np.arange(9)]
         assert np.allclose(arm_q, [*READY_Q, READY_Q[7]])
@@ -326,20 +420,62 @@ def test_advance_rules(bins, expected_change):
         assert np.allclose(c, start + np.array(expected_change), atol=1e-6) and (s == 0).all()
 
 
-def test_object_rule_sums_handover_counts():
+POOLED = CurriculumConfig(objects_schedule="pooled", objects_step=0.5)
+"""Our old object-count rule, kept as a named schedule."""
+
+
+def test_pooled_object_rule_sums_handover_counts():
     start = np.array([0.10, 0.8, 1.5], np.float32)  # ceil(1.5) = 2 objects
     split = {(2, 0): (72, 100), (2, 1): (30, 40), (2, 2): (40, 60)}  # 142/200 = 0.71 > 0.7
-    c, s = _advance(start, _stats(split))
+    c, s = _advance(start, _stats(split), POOLED)
     assert np.allclose(c, [0.10, 0.8, 2.0]) and (s == 0).all()
     short = {(2, 0): (72, 100), (2, 1): (30, 40), (2, 2): (40, 59)}  # 199 episodes
-    c, s = _advance(start, _stats(short))
+    c, s = _advance(start, _stats(short), POOLED)
     assert np.allclose(c, start) and (s != 0).any()
-    c, _ = _advance(start, _stats({(1, 1): (200, 200), (3, 0): (200, 200)}))  # other counts never count
+    c, _ = _advance(start, _stats({(1, 1): (200, 200), (3, 0): (200, 200)}), POOLED)  # other counts never count
     assert np.allclose(c, start)
 
 
+# Reference object-count schedule. Gap and opposite-goal probability sit at their final values, so
+# only the object rule can fire (the gap rule reads the (2, 1) bin too).
+def _objects(count, bins, config=None):
+    c, s = _advance(np.array([0.30, 0.8, count], np.float32), _stats(bins), config)
+    return float(c[2]), bool((s == 0).all())
+
+
+@pytest.mark.parametrize("count, bins, expected", [
+    (1.0, {(1, 1): (180, 200)}, 1.0),  # 0.9 exactly: not above the threshold
+    (1.0, {(1, 1): (181, 200)}, 1.1),  # 0.905 > 0.9: step 0.1
+    (1.0, {(1, 1): (199, 199)}, 1.0),  # one episode short of min_episodes
+    (1.0, {(1, 0): (200, 200), (1, 2): (200, 200), (2, 1): (200, 200)}, 1.0),  # only 1 object, 1 handover counts
+    (1.5, {(1, 1): (200, 200)}, 1.6),
+    (1.95, {(1, 1): (200, 200)}, 2.0),  # clamped at 2 at the end of the first phase
+    (2.0, {(1, 1): (200, 200)}, 2.0),  # from 2 on, the 1-object bin no longer counts
+    (2.0, {(2, 0): (140, 200), (2, 1): (70, 100), (2, 2): (35, 50)}, 2.0),  # mean 0.7 exactly
+    (2.0, {(2, 0): (141, 200), (2, 1): (70, 100), (2, 2): (35, 50)}, 2.501),  # mean 0.7017: step 0.501
+    # mean of the per-handover-count rates, not pooled: (1.0 + 0.6 + 0.6) / 3 = 0.733 > 0.7, pooled 0.619
+    (2.0, {(2, 0): (10, 10), (2, 1): (60, 100), (2, 2): (60, 100)}, 2.501),
+    # and the reverse: (1.0 + 0.4 + 0.65) / 3 = 0.683, pooled 184 / 220 = 0.836
+    (2.0, {(2, 0): (150, 150), (2, 1): (20, 50), (2, 2): (13, 20)}, 2.0),
+    (2.0, {(2, 0): (150, 150), (2, 1): (49, 49)}, 2.0),  # 199 episodes in the bins together
+    (2.0, {(2, 0): (150, 150), (2, 1): (50, 50)}, 2.501),  # 200: enough; empty bins stay out of the mean
+    (2.0, {(2, 3): (200, 200)}, 2.0),  # 3 handovers never count
+    (2.0, {(3, 0): (200, 200)}, 2.0),  # another count never counts
+    (2.501, {(2, 0): (200, 200)}, 2.501),  # current count = round(2.501) = 3 (most episodes), not 2
+    (2.501, {(3, 2): (200, 200)}, 3.002),
+    (3.002, {(3, 0): (200, 200)}, 3.503),  # round(3.002) = 3
+    (3.002, {(4, 0): (200, 200)}, 3.002),
+    (7.8, {(8, 1): (200, 200)}, 8.0),  # clamped at 8
+    (8.0, {(8, 0): (200, 200)}, 8.0),  # final: never fires
+])
+def test_reference_object_rule(count, bins, expected):
+    new, cleared = _objects(count, bins)
+    assert abs(new - expected) < 1e-5, (count, bins, new, expected)
+    assert cleared == (abs(new - count) > 1e-5)  # the window restarts exactly when the count changed
+
+
 def test_clamping_and_final_values():
-    ready = _stats({(1, 0): (200, 200), (2, 1): (200, 200), (8, 3): (200, 200)})
+    ready = _stats({(1, 0): (200, 200), (2, 1): (200, 200), (8, 2): (200, 200)})
     c, s = _advance(np.array([0.28, 0.7, 7.8], np.float32), ready)
     assert np.allclose(c, [0.28, 0.8, 7.8]) and (s == 0).all()  # opposite clamped to 0.8
     c, s = _advance(np.array([0.28, 0.8, 7.8], np.float32), ready)

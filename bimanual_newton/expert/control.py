@@ -26,7 +26,7 @@ class WaypointController:
         self.fresh = self.fresh | mask
 
     def actions(self, tcp: torch.Tensor, wp: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
-        """(N, 2, 3) TCP actions in [-1, 1] towards the waypoints ``wp``; ``base`` (2, 2) arm base xy.
+        """(N, 2, 3) TCP actions in [-1, 1] towards the waypoints ``wp``; ``base`` (N, 2, 2) arm base xy.
 
         The target's horizontal step is capped at ``travel_step``, its step away from the base at
         ``outward_step`` (the env's IK sags on fast or outward moves). The env sets

@@ -21,7 +21,7 @@ class View:
     goal_table: torch.Tensor  # (N, K)
     air: torch.Tensor  # (N, K) bool: goal above the resting height
     rest: torch.Tensor  # (N, 2, 3) rest waypoint per arm
-    base: torch.Tensor  # (2, 2) nominal arm base xy
+    base: torch.Tensor  # (N, 2, 2) nominal arm base xy (each world's gap)
     handover_grip: torch.Tensor  # (N,) grip distance from the block centre in a handover
     obj_pos: torch.Tensor  # (N, 3) current block of each world
     obj_axis: torch.Tensor  # (N, 3)

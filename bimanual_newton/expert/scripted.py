@@ -97,7 +97,7 @@ class ScriptedExpert:
         c = self.config
         robot = obs.robot.to(self.device)
         objects = obs.objects.to(self.device)
-        gap = self.env.info["curriculum"][0].to(self.device)
+        gap = self.env.info["table_gap"].to(self.device)  # (N,) each world's jittered gap
         v = View()
         v.tcp = robot[..., spaces.TCP_POS]
         v.tcp_speed = robot[..., spaces.TCP_VEL].norm(dim=-1)
@@ -109,11 +109,10 @@ class ScriptedExpert:
         v.table = (v.pos[..., 0] > 0.0).long()  # (N, K) owning arm
         v.goal_table = (v.goal[..., 0] > 0.0).long()
         v.air = v.goal[..., 2] > self.rest_z + c.air_goal_height
-        centre = self._sign * (0.5 * gap + 0.5 * self.table_width)  # (2,) own table centre x
+        centre = self._sign * (0.5 * gap[:, None] + 0.5 * self.table_width)  # (N, 2) own table centre x
         v.rest = torch.stack([centre, torch.zeros_like(centre), torch.full_like(centre, c.rest_height)], dim=-1)
-        v.rest = v.rest.expand(self.num_envs, 2, 3)
         mx, my = self.arm_mount  # arm 0's base on its table; arm 1's is the mirror image
-        v.base = torch.stack([centre - self._sign * mx, -self._sign * my], dim=-1)  # (2, 2) nominal base xy
+        v.base = torch.stack([centre - self._sign * mx, (-self._sign * my).expand_as(centre)], dim=-1)  # (N, 2, 2)
         v.handover_grip = torch.clamp(0.5 * gap - self.overreach + 0.01, min=c.handover_grip)
         # Current block of each world.
         o = self.obj
