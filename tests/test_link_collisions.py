@@ -13,12 +13,13 @@ import itertools
 
 import mujoco
 import numpy as np
-import pytest
 import warp as wp
+
+import newton
 
 from bimanual_newton.arm_ik import ArmIK
 from bimanual_newton.sim import Simulation
-from scenes.panda import LINK_COLLIDERS, PandaConfig
+from scenes.panda import JOINT_VELOCITY_LIMIT, LINK_COLLIDERS, PandaConfig
 from scenes.scene import READY_Q, SceneConfig, build_scene
 
 from .helpers import down_targets, tcp_positions
@@ -95,7 +96,7 @@ def _rollout(link_collisions: bool, steps: int = 14) -> dict:
     pos = wp.array(targets.astype(np.float32), dtype=wp.vec3, device=sim.device)
     rot = down_targets(sim)
     ramp, push = np.array(READY_Q[:7]), np.array(TABLE_PUSH_Q)
-    vmax = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]) * sim.config.control_dt
+    vmax = np.array(JOINT_VELOCITY_LIMIT) * sim.config.control_dt
     arm_gap, lowest = [], []
     for _ in range(steps):
         ik.solve(pos, rot)
@@ -175,11 +176,14 @@ def test_contact_filter_is_arm_arm_arm_table_arm_block_only():
         assert can_collide(g1, g2), (names[g1], names[g2])
 
 
-@pytest.mark.parametrize("link_collisions", [False, True])
-def test_switch_keeps_shape_layout(link_collisions):
-    """On or off, each arm has the same shapes in the same order (only the link capsules' size and
-    collision flag change), so off is the scene from before link collisions, shape for shape."""
-    scene = build_scene(1, SceneConfig(panda=PandaConfig(link_collisions=link_collisions)), device="cpu")
-    labels = list(scene.model.shape_label)
-    reference = list(build_scene(1, SceneConfig(panda=PandaConfig(link_collisions=not link_collisions)), device="cpu").model.shape_label)
-    assert labels == reference
+def test_switch_keeps_shape_layout():
+    """On or off, the same shapes in the same order (only the link capsules' size and collision flag
+    differ), so off is the scene from before link collisions, shape for shape; off, no link collides."""
+    on, off = (build_scene(1, SceneConfig(panda=PandaConfig(link_collisions=c)), device="cpu").model for c in (True, False))
+    assert list(on.shape_label) == list(off.shape_label)
+    collide = int(newton.ShapeFlags.COLLIDE_SHAPES)
+    for model, expected in ((on, True), (off, False)):
+        flags = model.shape_flags.numpy()
+        links = [s for s, name in enumerate(model.shape_label) if "/link" in name and not name.endswith("link0_vis")]
+        assert len(links) == 14
+        assert all(bool(flags[s] & collide) == expected for s in links)
