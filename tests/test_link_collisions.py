@@ -179,7 +179,8 @@ def test_contact_filter_is_arm_arm_arm_table_arm_block_only():
 def test_switch_keeps_shape_layout():
     """On or off, the same shapes in the same order (only the link capsules' size and collision flag
     differ), so off is the scene from before link collisions, shape for shape; off, no link collides."""
-    on, off = (build_scene(1, SceneConfig(panda=PandaConfig(link_collisions=c)), device="cpu").model for c in (True, False))
+    on, off = (build_scene(1, SceneConfig(panda=PandaConfig(link_collisions=c)), device="cpu").model
+               for c in (True, False))
     assert list(on.shape_label) == list(off.shape_label)
     collide = int(newton.ShapeFlags.COLLIDE_SHAPES)
     for model, expected in ((on, True), (off, False)):
