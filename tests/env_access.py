@@ -1,8 +1,6 @@
-"""Test support: read the env's per-world arrays by name, wherever the env keeps them.
+"""Test support: read and write the env's per-world arrays by name.
 
-The env's loose per-world arrays (``env.tcp_target``, ``env.terminated``, ...) are being regrouped
-into ``env.episode`` (episode state) and ``env.outputs`` (step outputs); tests read them through
-:func:`env_array` so they work before and after.
+The env keeps them in ``env.episode`` (episode state) and ``env.outputs`` (step outputs).
 """
 
 from __future__ import annotations
@@ -14,16 +12,12 @@ GROUPS = ("episode", "outputs")
 
 
 def env_array(env, name: str) -> wp.array:
-    """The env's array ``name`` from ``env.episode``/``env.outputs`` if there, else ``env.<name>``."""
+    """The env's array ``name`` from ``env.episode`` or ``env.outputs``."""
     for group in GROUPS:
-        holder = getattr(env, group, None)
-        if holder is not None and hasattr(holder, name):
+        holder = getattr(env, group)
+        if hasattr(holder, name):
             return getattr(holder, name)
-    if hasattr(env, name):
-        return getattr(env, name)
-    if hasattr(env, "_" + name):  # e.g. count_finished, private today
-        return getattr(env, "_" + name)
-    raise AttributeError(f"env has no array {name!r} (looked in {GROUPS} and on the env)")
+    raise AttributeError(f"env has no array {name!r} (looked in env.{' and env.'.join(GROUPS)})")
 
 
 def read(env, name: str) -> np.ndarray:

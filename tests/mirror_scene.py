@@ -45,6 +45,8 @@ import warp as wp
 
 from scenes.layout import ARM_COORDS, NUM_ARMS
 
+from .env_access import env_array
+
 HALF_TURN = np.array([-1.0, -1.0, 1.0], dtype=np.float32)
 """The half turn about z acting on a vector: ``(x, y, z) -> (-x, -y, z)``."""
 
@@ -93,11 +95,6 @@ class WorldState:
 COUNTERS = ("num_objects", "num_handovers", "episode_step", "success_steps", "idle_count",
             "reward", "success", "terminated", "truncated", "done", "episode_length")
 """Per-world env arrays that M leaves unchanged (counts, step outputs)."""
-
-
-def env_array(env, name: str):
-    """An episode-state or step-output array of the env by name."""
-    return getattr(env.episode, name) if hasattr(env.episode, name) else getattr(env.outputs, name)
 
 
 def _arm_rows(flat: np.ndarray, starts: np.ndarray) -> np.ndarray:
