@@ -6,7 +6,7 @@ import warp as wp
 
 from kernels.curriculum import (
     CURRICULUM_GAP, CURRICULUM_NAMES, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, OBJECTS_POOLED, OBJECTS_REFERENCE,
-    CurriculumRules,
+    CurriculumRules, advance_curriculum,
 )
 
 from .config import CurriculumConfig
@@ -39,3 +39,9 @@ def curriculum_rules(config: CurriculumConfig) -> CurriculumRules:
 def curriculum_dict(values) -> dict[str, float]:
     """{slot name: value} of a (3,) sequence of curriculum values."""
     return {name: float(values[i]) for i, name in enumerate(CURRICULUM_NAMES)}
+
+
+def advance_curricula(config: CurriculumConfig, *, rules: CurriculumRules, stats: wp.array, curriculum: wp.array):
+    """Let the success rules fire (``mode="success"``); ``mode="fixed"`` holds every value."""
+    if config.mode == "success":
+        advance_curriculum(rules=rules, stats=stats, curriculum=curriculum)

@@ -16,7 +16,7 @@ import torch
 import warp as wp
 
 from kernels.actions import apply_actions, set_target_rotation
-from kernels.curriculum import accumulate_episode_stats, advance_curriculum
+from kernels.curriculum import accumulate_episode_stats
 from kernels.observations import compute_observations, update_tcp_motion
 from kernels.reset import clear_solver_warmstart, sample_episodes
 from kernels.task import begin_episodes, evaluate_task
@@ -27,7 +27,7 @@ from . import spaces
 from .arm_ik import ArmIK, down_rotation_in_base
 from .buffers import EpisodeState, Observation, ObservationBuffers, StepOutputs
 from .config import EnvConfig
-from .curriculum import curriculum_dict, curriculum_rules, initial_curriculum
+from .curriculum import advance_curricula, curriculum_dict, curriculum_rules, initial_curriculum
 from .episodes import episode_sampling
 from .sim import Simulation, resolve_device
 
@@ -214,8 +214,8 @@ class BimanualEnv:
         for stats in (self.curriculum_stats, self.episode_stats):
             accumulate_episode_stats(count_mask=out.count_finished, success=out.success,
                                      num_objects=ep.num_objects, num_handovers=ep.num_handovers, stats=stats)
-        if self.config.curriculum.mode == "success":
-            advance_curriculum(rules=self._curriculum_rules, stats=self.curriculum_stats, curriculum=self.curriculum)
+        advance_curricula(self.config.curriculum, rules=self._curriculum_rules, stats=self.curriculum_stats,
+                          curriculum=self.curriculum)
 
     def _reset_worlds(self, mask: wp.array):
         """Restart the masked worlds: new episode, layout, TCP targets, counters, observations."""

@@ -18,7 +18,7 @@ import kernels.curriculum as cur
 import kernels.reset as reset
 from bimanual_newton import episodes
 from bimanual_newton.config import CurriculumConfig, EnvConfig, TaskConfig
-from bimanual_newton.curriculum import curriculum_rules, initial_curriculum
+from bimanual_newton.curriculum import advance_curricula, curriculum_rules, initial_curriculum
 from scenes.panda import FLANGE_D, HAND_YAW, PANDA_DH, TCP_OFFSET
 from scenes.scene import READY_Q, SceneConfig, arm_base_xform, build_scene
 
@@ -386,8 +386,7 @@ def _advance(curriculum, stats, config=None):
     c = wp.array(curriculum, dtype=wp.float32, device="cpu")
     s = wp.array(stats.astype(np.float32), dtype=wp.float32, device="cpu")
     config = config or CurriculumConfig()
-    if config.mode == "success":  # the env launches the rules only in this mode
-        cur.advance_curriculum(rules=curriculum_rules(config), stats=s, curriculum=c)
+    advance_curricula(config, rules=curriculum_rules(config), stats=s, curriculum=c)
     return c.numpy(), s.numpy()
 
 
