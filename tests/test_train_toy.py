@@ -11,7 +11,7 @@ import torch
 from bimanual_newton import spaces
 from bimanual_newton.reward import compute_reward
 from kernels.task import END_REASONS
-from train.toy import ToyConfig, ToyEnv
+from train.toy import ToyConfig, ToyEnv, scripted_actions
 
 
 def test_toy_env_keeps_the_env_contract():
@@ -58,6 +58,13 @@ def toy_success(policy, config: ToyConfig, worlds: int = 256) -> float:
         succeeded |= new & terminated
         finished |= new
     return float(succeeded.float().mean())
+
+
+@pytest.mark.parametrize("opposite", [0.0, 0.8, 1.0])
+def test_scripted_solver_solves_the_toy_task(opposite):
+    """The toy task is solvable from the observation alone (pick, hand over the gap, place)."""
+    config = ToyConfig(table_gap=0.30, opposite_goal_prob=opposite, seed=3)
+    assert toy_success(lambda obs: scripted_actions(obs, config), config, worlds=256) >= 0.95
 
 
 @pytest.mark.skipif(os.environ.get("TRAIN_LEARNING_TEST") != "1", reason="3 + 3 minutes of CPU: set TRAIN_LEARNING_TEST=1")

@@ -264,6 +264,76 @@ class ToyEnv:
         obs.policy.copy_(torch.cat((flat, objects.flatten(1), (self.goal * m).flatten(1)), -1))
 
 
+def scripted_actions(obs: Observation, config: ToyConfig) -> torch.Tensor:
+    """A hand-written solver of the toy task, driven by the observation only: (N, 8) actions.
+
+    Per world it works on the first active block that is not at its goal: the arm of the block's
+    table picks it (by its centre for a local goal, by the end away from the gap for a handover),
+    carries it to its goal and opens, or to the gap, where the other arm closes on the end that
+    sticks out and the giver opens once the taker is closed. It proves the toy task solvable
+    (``tests/test_train_toy.py``) and is no part of the learner.
+    """
+    n, k = obs.object_mask.shape
+    dev = obs.object_mask.device
+    hand, width = obs.robot[..., spaces.TCP_POS], obs.robot[..., spaces.FINGER_WIDTH]
+    block, goal, mask = obs.achieved_goal, obs.desired_goal, obs.object_mask
+    far = (torch.linalg.vector_norm(block - goal, dim=-1) > 0.5 * config.task.success_distance) & (mask > 0.5)
+    slot = torch.where(far.any(-1), far.float().argmax(-1), torch.zeros(n, dtype=torch.long, device=dev))
+    rows = torch.arange(n, device=dev)
+    b, g = block[rows, slot], goal[rows, slot]
+    box = torch.tensor(config.grasp_box, device=dev)
+    rest = goal_resting_height(config.scene)
+    # Which hand holds the block: closed on it (width 0.04 means holding; the toy's finger rule).
+    in_box = ((b.unsqueeze(1) - hand).abs() <= box).all(-1)  # (N, 2)
+    holding = (width - 0.04).abs() < 1e-4
+    held_by = torch.where(holding[:, 0] & in_box[:, 0], 0, torch.where(holding[:, 1] & in_box[:, 1], 1, -1))
+    own = (b[:, 0] > 0).long()  # arm of the table under the block (arm 0 at negative x)
+    goal_arm = (g[:, 0] > 0).long()
+    towards_gap = torch.tensor([1.0, -1.0], device=dev)
+    target = hand.clone()
+    close = torch.zeros(n, 2, dtype=torch.bool, device=dev)
+    lift = 0.08
+    for arm in range(2):
+        t = target[:, arm]
+        sgn = towards_gap[arm]
+        mine_free = (held_by < 0) & (own == arm)
+        # Pick: above the grasp point, then down onto it; close once there.
+        grip_x = torch.where(goal_arm == arm, b[:, 0], b[:, 0] - sgn * 0.9 * box[0])
+        grasp = torch.stack((grip_x, b[:, 1], b[:, 2]), -1)
+        near = ((hand[:, arm] - grasp).abs() <= 0.01).all(-1)
+        above = ((hand[:, arm, :2] - grasp[:, :2]).abs() <= 0.01).all(-1)
+        pick_target = torch.where(above.unsqueeze(-1), grasp, torch.cat((grasp[:, :2], torch.full_like(grasp[:, 2:], rest + lift)), -1))
+        t = torch.where(mine_free.unsqueeze(-1), pick_target, t)
+        close[:, arm] |= mine_free & near
+        # Carry: a held block goes to its goal (own table) or to the gap (other table).
+        mine_held = held_by == arm
+        offset = b - hand[:, arm]
+        place = g - offset
+        place = torch.stack((place[:, 0], place[:, 1], torch.full_like(place[:, 0], rest + 0.01) - offset[:, 2]), -1)
+        at_place = ((b[:, :2] - g[:, :2]).abs() <= 0.01).all(-1)
+        handover = torch.stack((torch.zeros_like(b[:, 0]), torch.zeros_like(b[:, 0]), torch.full_like(b[:, 0], rest + lift)), -1)
+        carry_target = torch.where((goal_arm == arm).unsqueeze(-1), place, handover)
+        t = torch.where(mine_held.unsqueeze(-1), carry_target, t)
+        other = 1 - arm
+        taker_ready = (width[:, other] < 1e-4) & in_box[:, other]
+        release = (goal_arm == arm) & at_place | (goal_arm != arm) & taker_ready
+        close[:, arm] |= mine_held & ~release
+        # Take: the other arm meets a block held for a handover to it and closes when in reach.
+        giver_holds = (held_by == other) & (goal_arm == arm)
+        meet = torch.stack((b[:, 0] - sgn * 0.5 * box[0], b[:, 1], b[:, 2]), -1)
+        t = torch.where(giver_holds.unsqueeze(-1), meet, t)
+        close[:, arm] |= giver_holds & in_box[:, arm]
+        # Idle arms wait above their table, clear of the block.
+        idle = ~mine_free & ~mine_held & ~giver_holds
+        wait = torch.stack((config.scene.region_centre_x(arm, obs.robot.new_tensor(config.table_gap)).expand(n),
+                            torch.zeros_like(b[:, 0]), torch.full_like(b[:, 0], 0.2)), -1)
+        t = torch.where(idle.unsqueeze(-1), wait, t)
+        target[:, arm] = t
+    delta = ((target - hand) / config.hand_step).clamp(-1.0, 1.0)
+    finger = torch.where(close, -1.0, 1.0).unsqueeze(-1)
+    return torch.cat((delta, finger), -1).flatten(1)
+
+
 def make_toy_env(num_envs: int, device: str = "cpu", config: ToyConfig | None = None) -> ToyEnv:
     return ToyEnv(num_envs, device, config)
 
