@@ -2,7 +2,8 @@
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
 # Usage: bash benchmarks/gpu_session.sh [refactor|experts|sac]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
-#             commit before issue 9, carried in) against this tree, interleaved twice on one card;
+#             commit before issue 9, carried in) against .after/ (another archive) or this tree,
+#             interleaved twice on one card;
 #             both with link collisions off (the old default), then this tree with them on, and the
 #             bare physics with and without link collisions.
 #   experts:  the scripted expert over 4096 episodes with link collisions on: 1 block local, 1 block
@@ -17,8 +18,8 @@ if [ "$mode" = "refactor" ]; then
   for round in 1 2; do
     echo "== round $round: before (pre-refactor tree, link collisions off by its default)"
     (cd .before && envb --out "$OUT/before.jsonl")
-    echo "== round $round: after (this tree, --link-collisions off)"
-    envb --link-collisions off --out "$OUT/after.jsonl"
+    echo "== round $round: after (.after/ if carried, else this tree; --link-collisions off)"
+    if [ -d .after ]; then (cd .after && envb --link-collisions off --out "$OUT/after.jsonl"); else envb --link-collisions off --out "$OUT/after.jsonl"; fi
   done
   echo "== after, link collisions on (the new default)"
   envb --link-collisions on --out "$OUT/after_collisions.jsonl"

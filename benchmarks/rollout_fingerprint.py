@@ -37,8 +37,9 @@ def _record(env, act, steps: int) -> dict[str, np.ndarray]:
     return {k: np.stack(v) for k, v in rows.items()}
 
 
-def record(steps: int = 30, link_collisions: bool | None = None) -> dict[str, np.ndarray]:
-    """``link_collisions`` overrides ``PandaConfig.link_collisions`` (None: the default)."""
+def record(steps: int = 30, link_collisions: bool | None = None, moving_bases: bool = False) -> dict[str, np.ndarray]:
+    """``link_collisions`` overrides ``PandaConfig.link_collisions`` (None: the default);
+    ``moving_bases`` applies ``bimanual_newton.config.moving_bases`` (the geometry before issue 10)."""
     from dataclasses import replace
 
     from bimanual_newton import EnvConfig, make_env
@@ -46,6 +47,10 @@ def record(steps: int = 30, link_collisions: bool | None = None) -> dict[str, np
     from tools.demo import task_config
 
     def scene(config):
+        if moving_bases:
+            from bimanual_newton.config import moving_bases as old_geometry
+
+            config = old_geometry(config)
         if link_collisions is None:
             return config
         return replace(config, scene=replace(config.scene, panda=replace(config.scene.panda, link_collisions=link_collisions)))
@@ -89,8 +94,11 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--link-collisions", choices=("on", "off"), default=None,
                         help="override PandaConfig.link_collisions (compare versions with different defaults)")
+    parser.add_argument("--geometry", choices=("reference", "moving-bases"), default="reference",
+                        help="moving-bases: the scene geometry before issue 10 (compare with older commits)")
     args = parser.parse_args(argv)
-    data = record(args.steps, None if args.link_collisions is None else args.link_collisions == "on")
+    data = record(args.steps, None if args.link_collisions is None else args.link_collisions == "on",
+                  moving_bases=args.geometry == "moving-bases")
     np.savez(args.out, **data)
     print(f"wrote {args.out}: {len(data)} arrays, {args.steps} steps each")
     if args.compare:

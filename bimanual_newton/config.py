@@ -30,11 +30,11 @@ class ActionConfig:
     """TCP displacement per control step = action * max_tcp_speed * control period (0.2 m at 10 Hz)."""
     target_filter: float = 0.5
     """Low-pass weight of the new TCP target: filtered = w * new + (1 - w) * previous."""
-    workspace_x: tuple[float, float] = (-0.33, 0.43)
-    """TCP range across the gap, from the own table's centre, positive towards the gap;
-    the upper bound reaches 8 cm past the table's inner edge, over the gap."""
+    workspace_x: tuple[float, float] = (-0.33, 0.33)
+    """TCP range across the gap, from the own region centre (``SceneConfig.region_centre_x``),
+    positive towards the gap; the reference's +-0.33 m lets the hands meet 4 cm apart over the gap."""
     workspace_y: tuple[float, float] = (-0.2, 0.2)
-    """TCP range along the tables, from the table centre (y = 0)."""
+    """TCP range along the tables, from the region centre (y = 0)."""
     workspace_z: tuple[float, float] = (0.02, 0.32)
     """TCP height range above the table top."""
 
@@ -67,6 +67,10 @@ class TaskConfig:
     object_region: tuple[float, float] = (0.4, 0.3)
     """Initial block centres: (x, y) extent of a region on each table, centred on the table's region
     centre (``SceneConfig.region_centre_x``); reference code 0.4 x 0.3 m."""
+    table_edge_margin: float = 0.03
+    """Block and goal regions are cut to keep their points this far inside the table's inner edge
+    (``SceneConfig.region_cut``): at wide gaps the fixed regions reach past it, and a block
+    centred past the edge would fall into the gap."""
     goal_region: tuple[float, float, float] = (0.4, 0.3, 0.2)
     """Goal box per table (x, y, height above the resting height), centred like ``object_region``."""
     goal_spacing: tuple[float, float] = (0.24, 0.08)
@@ -114,6 +118,7 @@ class TaskConfig:
         if self.steps_after_success < 0 or self.idle_steps < 1:
             raise ValueError(f"TaskConfig.steps_after_success >= 0 and idle_steps >= 1, got "
                              f"{self.steps_after_success}, {self.idle_steps}")
+        _check_range("TaskConfig", "table_edge_margin", self.table_edge_margin, 0.0, 0.2)
         for name in ("air_goal_prob", "start_in_hand_prob"):
             _check_range("TaskConfig", name, getattr(self, name), 0.0, 1.0)
         for name in ("object_region", "goal_region"):
@@ -234,6 +239,17 @@ class EnvConfig:
 
         with open(path) as f:
             return cls.from_dict(yaml.safe_load(f) or {})
+
+
+def moving_bases(config: EnvConfig | None = None) -> EnvConfig:
+    """``config`` (default: the defaults) with this project's geometry before issue 10: bases,
+    regions and workspace box ride on 0.7 m tables, centred on them, and the TCP may reach 8 cm
+    past its table's inner edge. The default is the reference code's (bases fixed at x = +-0.35)."""
+    config = config or EnvConfig()
+    scene = dataclasses.replace(config.scene, bases_on_tables=True,
+                                table_size=(0.7, *config.scene.table_size[1:]))
+    action = dataclasses.replace(config.action, workspace_x=(-0.33, 0.43))
+    return dataclasses.replace(config, scene=scene, action=action)
 
 
 def _from_dict(cls, data: dict[str, Any], where: str):

@@ -173,8 +173,7 @@ class BimanualEnv:
             filter_weight=a.target_filter,
             workspace_lo=wp.vec3(a.workspace_x[0], a.workspace_y[0], a.workspace_z[0]),
             workspace_hi=wp.vec3(a.workspace_x[1], a.workspace_y[1], a.workspace_z[1]),
-            table_width=self.config.scene.table_size[0], table_top=self.config.scene.table_top,
-            finger_travel=FINGER_TRAVEL, tcp_target=ep.tcp_target, joint_target_q=sim.control.joint_target_q,
+            layout=sim.layout, finger_travel=FINGER_TRAVEL, tcp_target=ep.tcp_target, joint_target_q=sim.control.joint_target_q,
         )
 
     def _evaluate_task(self):

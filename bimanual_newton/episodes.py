@@ -14,6 +14,7 @@ from scenes.layout import resting_height
 from scenes.scene import READY_Q, SceneConfig
 
 from .config import EnvConfig
+from .sim import table_layout
 
 
 def block_extent(scene: SceneConfig) -> tuple[float, float, float]:
@@ -49,10 +50,9 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     p.placement_tries = task.placement_tries
     p.placement_restarts = task.placement_restarts
     p.placement_fallbacks = wp.zeros(2, dtype=wp.int32, device=device)
-    p.table_width = scene.table_size[0]
-    p.table_top = scene.table_top
+    p.edge_margin = task.table_edge_margin
+    p.layout = table_layout(scene)
     p.rest_height = resting_height(scene.object_size)
-    p.arm_mount = wp.vec2(*scene.arm_mount)
     p.object_extent = wp.vec3(*block_extent(scene))
     p.park_position = park_position
     p.ready_q = wp.array(READY_Q, dtype=wp.float32, device=device)

@@ -68,7 +68,8 @@ def sample_goals(table: torch.Tensor, gap: torch.Tensor, task: TaskConfig, scene
     """Goals drawn uniformly in the goal region of the given tables, in the scene frame.
 
     The region is ``TaskConfig.goal_region`` (x, y extent, air height range) centred at
-    ``SceneConfig.region_centre_x(table, gap)``, y = 0, resting height above the table top.
+    ``SceneConfig.region_centre_x(table, gap)``, y = 0, resting height above the table top, cut at
+    the table's inner edge (``SceneConfig.region_cut``), as the env's sampler does.
     Unlike the env's sampler it keeps no spacing between goals (relabelled goals need none).
 
     Args:
@@ -82,9 +83,10 @@ def sample_goals(table: torch.Tensor, gap: torch.Tensor, task: TaskConfig, scene
     """
     rx, ry, rz = task.goal_region
     gap = gap.unsqueeze(-1).to(torch.float32)
-    centre = torch.where(table == 0, scene.region_centre_x(0, gap), scene.region_centre_x(1, gap))
+    shift, extent_x = scene.region_cut(gap, rx, task.table_edge_margin)
+    centre = torch.where(table == 0, scene.region_centre_x(0, gap) - shift, scene.region_centre_x(1, gap) + shift)
     u = torch.rand(*table.shape, 3, device=table.device, generator=generator)
-    x = centre + rx * (u[..., 0] - 0.5)
+    x = centre + extent_x * (u[..., 0] - 0.5)
     y = ry * (u[..., 1] - 0.5)
     z = torch.full_like(x, goal_resting_height(scene))
     if air is not None:

@@ -16,8 +16,19 @@ import warp as wp
 
 import newton
 from kernels.diagnostics import accumulate_solver_health
-from kernels.layout import apply_world_layout, hold_parked_objects
-from scenes.scene import NUM_ARMS, Scene
+from kernels.layout import TableLayout, apply_world_layout, hold_parked_objects
+from scenes.scene import NUM_ARMS, Scene, SceneConfig
+
+
+def table_layout(config: SceneConfig) -> TableLayout:
+    """The layout kernels' view of the scene geometry (``kernels.layout.TableLayout``)."""
+    layout = TableLayout()
+    layout.table_width = config.table_size[0]
+    layout.table_top = config.table_top
+    layout.region_x = config.region_x
+    layout.bases_on_tables = 1 if config.bases_on_tables else 0
+    layout.arm_mount = wp.vec2(*config.arm_mount)
+    return layout
 
 
 @dataclass(frozen=True)
@@ -150,6 +161,7 @@ class Simulation:
 
         cfg = scene.config
         n, k = self.num_worlds, cfg.max_objects
+        self.layout = table_layout(cfg)
         self.table_gap = wp.full(n, cfg.table_gap, dtype=wp.float32, device=self.device)
         """(N,) table gap of each world [m]; applied by :meth:`apply_layout`."""
         self.base_offset = wp.zeros((n, NUM_ARMS), dtype=wp.vec3, device=self.device)
@@ -176,9 +188,7 @@ class Simulation:
                 self.base_offset,
                 idx.table_joint,
                 idx.arm_root_joint,
-                cfg.table_size[0],
-                cfg.table_top,
-                wp.vec2(*cfg.arm_mount),
+                self.layout,
             ],
             outputs=[self.model.joint_X_p],
             device=self.device,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from kernels.layout import region_centre_x
+from kernels.layout import TableLayout, arm_sign, region_centre_x
 from scenes.layout import FINGER_Q
 from scenes.spaces import ACT_DELTA, ACT_FINGER, ARM_ACTION_DIM
 
@@ -15,18 +15,12 @@ FINGER_0 = wp.constant(FINGER_Q)
 
 
 @wp.func
-def arm_sign(arm: int) -> float:
-    """-1 for arm 0 (table at -x), +1 for arm 1."""
-    return wp.where(arm == 0, -1.0, 1.0)
-
-
-@wp.func
-def workspace_point(arm: int, gap: float, table_width: float, table_top: float, u: wp.vec3) -> wp.vec3:
+def workspace_point(arm: int, gap: float, layout: TableLayout, u: wp.vec3) -> wp.vec3:
     """World point of arm-local workspace coordinates ``u`` = (towards the gap, along the table
     as seen by that arm, height above the table top); arm 1's frame is arm 0's turned by 180 degrees."""
     s = arm_sign(arm)
-    centre_x = region_centre_x(arm, gap, table_width)
-    return wp.vec3(centre_x - s * u[0], -s * u[1], table_top + u[2])
+    centre_x = region_centre_x(arm, gap, layout)
+    return wp.vec3(centre_x - s * u[0], -s * u[1], layout.table_top + u[2])
 
 
 @wp.kernel
@@ -39,8 +33,7 @@ def apply_actions_kernel(
     filter_weight: float,  # weight of the new target in the low-pass filter
     workspace_lo: wp.vec3,  # arm-local workspace box (see workspace_point)
     workspace_hi: wp.vec3,
-    table_width: float,
-    table_top: float,
+    layout: TableLayout,
     finger_travel: float,
     # outputs
     tcp_target: wp.array2d[wp.vec3],  # (N, 2) filtered, clipped TCP target (also its own filter state)
@@ -56,8 +49,8 @@ def apply_actions_kernel(
     )
     raw = wp.transform_get_translation(tcp_pose[w, arm]) + delta * max_step
     filtered = filter_weight * raw + (1.0 - filter_weight) * tcp_target[w, arm]
-    lo = workspace_point(arm, table_gap[w], table_width, table_top, workspace_lo)
-    hi = workspace_point(arm, table_gap[w], table_width, table_top, workspace_hi)
+    lo = workspace_point(arm, table_gap[w], layout, workspace_lo)
+    hi = workspace_point(arm, table_gap[w], layout, workspace_hi)
     tcp_target[w, arm] = wp.vec3(
         wp.clamp(filtered[0], wp.min(lo[0], hi[0]), wp.max(lo[0], hi[0])),
         wp.clamp(filtered[1], wp.min(lo[1], hi[1]), wp.max(lo[1], hi[1])),
@@ -86,13 +79,13 @@ def set_target_rotation_kernel(
 # --- host side ----------------------------------------------------------------------------
 def apply_actions(
     *, actions: wp.array, tcp_pose: wp.array, table_gap: wp.array, arm_q_start: wp.array, max_step: float,
-    filter_weight: float, workspace_lo: wp.vec3, workspace_hi: wp.vec3, table_width: float, table_top: float,
+    filter_weight: float, workspace_lo: wp.vec3, workspace_hi: wp.vec3, layout: TableLayout,
     finger_travel: float, tcp_target: wp.array, joint_target_q: wp.array,
 ):
     """Turn the (N, 8) actions into filtered, clipped TCP targets and finger joint targets."""
     wp.launch(apply_actions_kernel, dim=tcp_target.shape, device=actions.device, inputs=[
         actions, tcp_pose, table_gap, arm_q_start, max_step, filter_weight, workspace_lo, workspace_hi,
-        table_width, table_top, finger_travel,
+        layout, finger_travel,
     ], outputs=[tcp_target, joint_target_q])
 
 

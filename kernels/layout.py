@@ -10,35 +10,61 @@ from __future__ import annotations
 import warp as wp
 
 
+@wp.struct
+class TableLayout:
+    """The scene geometry the layout formulas read; built once from ``scenes.scene.SceneConfig``
+    (``bimanual_newton.sim.table_layout``)."""
+
+    table_width: float  # x extent of a table [m]
+    table_top: float  # table height [m]
+    region_x: float  # |x| of the fixed bases, regions and workspace [m]
+    bases_on_tables: int  # 1: they ride on the tables instead (SceneConfig.bases_on_tables)
+    arm_mount: wp.vec2  # arm 0's base relative to its region centre (x, y) [m]
+
+
 @wp.func
-def table_centre_x(arm: int, gap: float, table_width: float) -> float:
+def arm_sign(arm: int) -> float:
+    """-1 for arm 0 (its table at -x), +1 for arm 1."""
+    return wp.where(arm == 0, -1.0, 1.0)
+
+
+@wp.func
+def table_centre_x(arm: int, gap: float, layout: TableLayout) -> float:
     """x of arm ``arm``'s table centre; the same formula as ``scenes.scene.SceneConfig.table_centre_x``."""
-    return wp.where(arm == 0, -1.0, 1.0) * (0.5 * gap + 0.5 * table_width)
+    return arm_sign(arm) * (0.5 * gap + 0.5 * layout.table_width)
 
 
 @wp.func
-def region_centre_x(arm: int, gap: float, table_width: float) -> float:
-    """x of the centre of arm ``arm``'s object and goal regions and TCP workspace
+def region_centre_x(arm: int, gap: float, layout: TableLayout) -> float:
+    """x of the centre of arm ``arm``'s object and goal regions, TCP workspace and base
     (``scenes.scene.SceneConfig.region_centre_x``)."""
-    return table_centre_x(arm, gap, table_width)
+    if layout.bases_on_tables != 0:
+        return table_centre_x(arm, gap, layout)
+    return arm_sign(arm) * layout.region_x
 
 
 @wp.func
-def arm_base_transform(
-    arm: int, gap: float, table_width: float, table_top: float, mount: wp.vec2, offset: wp.vec3
-) -> wp.transform:
+def region_cut(gap: float, extent_x: float, edge_margin: float, layout: TableLayout) -> wp.vec2:
+    """(outward shift of the centre, x extent) of a region ``extent_x`` wide at ``region_centre_x``,
+    cut to stay ``edge_margin`` inside the table's inner edge (``scenes.scene.SceneConfig.region_cut``)."""
+    cut = wp.max(0.5 * gap + edge_margin - (region_centre_x(1, gap, layout) - 0.5 * extent_x), 0.0)
+    return wp.vec2(0.5 * cut, extent_x - cut)
+
+
+@wp.func
+def arm_base_transform(arm: int, gap: float, layout: TableLayout, offset: wp.vec3) -> wp.transform:
     """Arm ``arm``'s link-0 pose; ``offset`` = (forward, left [m], yaw [rad]) in the arm's own frame.
 
     Same formula as ``scenes.scene.arm_base_xform``.
     """
-    sign = wp.where(arm == 0, -1.0, 1.0)
+    sign = arm_sign(arm)
     yaw = -sign * wp.HALF_PI + offset[2]
     c = wp.cos(yaw)
     s = wp.sin(yaw)
-    table_x = table_centre_x(arm, gap, table_width)
-    x = table_x - sign * mount[0] + offset[0] * c - offset[1] * s
+    mount = layout.arm_mount
+    x = region_centre_x(arm, gap, layout) - sign * mount[0] + offset[0] * c - offset[1] * s
     y = -sign * mount[1] + offset[0] * s + offset[1] * c
-    return wp.transform(wp.vec3(x, y, table_top), wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw))
+    return wp.transform(wp.vec3(x, y, layout.table_top), wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw))
 
 
 @wp.kernel
@@ -48,9 +74,7 @@ def apply_world_layout(
     base_offset: wp.array2d[wp.vec3],  # (N, 2) per-arm base offset (forward, left, yaw)
     table_joint: wp.array2d[wp.int32],  # (N, 2)
     arm_root_joint: wp.array2d[wp.int32],  # (N, 2)
-    table_width: float,
-    table_top: float,
-    mount: wp.vec2,
+    layout: TableLayout,
     # outputs
     joint_X_p: wp.array[wp.transform],
 ):
@@ -59,9 +83,9 @@ def apply_world_layout(
     if world_mask[w] == 0:
         return
     gap = table_gap[w]
-    table_x = table_centre_x(arm, gap, table_width)
-    joint_X_p[table_joint[w, arm]] = wp.transform(wp.vec3(table_x, 0.0, 0.5 * table_top), wp.quat_identity())
-    joint_X_p[arm_root_joint[w, arm]] = arm_base_transform(arm, gap, table_width, table_top, mount, base_offset[w, arm])
+    table_x = table_centre_x(arm, gap, layout)
+    joint_X_p[table_joint[w, arm]] = wp.transform(wp.vec3(table_x, 0.0, 0.5 * layout.table_top), wp.quat_identity())
+    joint_X_p[arm_root_joint[w, arm]] = arm_base_transform(arm, gap, layout, base_offset[w, arm])
 
 
 @wp.kernel

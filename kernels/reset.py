@@ -15,7 +15,7 @@ import warp as wp
 
 from kernels.curriculum import COUNT_EPS, CURRICULUM_GAP, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE
 from kernels.ik import panda_tcp, vec7
-from kernels.layout import arm_base_transform, region_centre_x
+from kernels.layout import TableLayout, arm_base_transform, arm_sign, region_centre_x, region_cut
 from scenes.layout import ARM_COORDS, ARM_JOINTS, FINGER_JOINTS, FINGER_Q, NUM_ARMS
 
 MAX_OBJECTS = 16
@@ -113,16 +113,15 @@ class EpisodeSampling:
     air_goal_max_objects: int  # AIR_PER_EPISODE: no air goal with more blocks than this
     start_in_hand_prob: float
     object_region: wp.vec2  # (x, y) extent of block centres [m]
+    edge_margin: float  # regions are cut to stay this far inside the table's inner edge [m]
     object_spacing: wp.vec2  # (sx, sy): blocks of one table |dx| > sx or |dy| > sy apart [m]
     goal_region: wp.vec3  # (x, y) extent and air height range [m]
     goal_spacing: wp.vec2  # (sx, sy) for the goals of one table [m]
     placement_tries: int  # candidates per point before a table restarts
     placement_restarts: int  # redraws of a table's points before the other table is tried
     placement_fallbacks: wp.array[wp.int32]  # (2,) FALLBACK_* counts of points kept unspaced (atomic, cumulative)
-    table_width: float
-    table_top: float
+    layout: TableLayout
     rest_height: float  # resting block centre above the table top [m]
-    arm_mount: wp.vec2
     object_extent: wp.vec3  # block extent in its body frame (long side along x) [m]
     park_position: wp.array[wp.vec3]  # (K,)
     ready_q: wp.array[wp.float32]  # (ARM_COORDS - 1,) READY_Q: 7 arm angles, finger coordinate
@@ -214,7 +213,11 @@ def sample_episodes_kernel(
     object_stream = wp.randi(state)
     goal_stream = wp.randi(state)
 
-    # Tables, then spaced positions (offsets from the region centres) table by table.
+    # Tables, then spaced positions (offsets from the regions' centres, cut at the tables' inner edges).
+    object_cut = region_cut(gap, p.object_region[0], p.edge_margin, p.layout)
+    goal_cut = region_cut(gap, p.goal_region[0], p.edge_margin, p.layout)
+    object_xy = wp.vec2(object_cut[1], p.object_region[1])
+    goal_xy = wp.vec2(goal_cut[1], p.goal_region[1])
     ox = fvec16()
     oy = fvec16()
     ot = ivec16()
@@ -232,13 +235,12 @@ def sample_episodes_kernel(
             ot[k] = -2  # in the hand of arm t: outside every table's spacing check
             object_table[w, k] = t
         else:
-            ox, oy, ot, t_used, spaced = place_spaced(object_stream, ox, oy, ot, k, t, p.object_region,
+            ox, oy, ot, t_used, spaced = place_spaced(object_stream, ox, oy, ot, k, t, object_xy,
                                                       p.object_spacing, p.placement_tries, p.placement_restarts)
             object_table[w, k] = t_used
             if spaced == 0:
                 wp.atomic_add(p.placement_fallbacks, FALLBACK_OBJECT, 1)
     handovers = int(0)
-    goal_xy = wp.vec2(p.goal_region[0], p.goal_region[1])
     for k in range(n):
         t = object_table[w, k]
         g = wp.where(opposite[k] == 1, 1 - t, t)
@@ -268,7 +270,7 @@ def sample_episodes_kernel(
         air_height[k] = wp.where(air, height, 0.0)
         air_used[g] = air_used[g] + wp.where(air, 1, 0)
 
-    rest_z = p.table_top + p.rest_height
+    rest_z = p.layout.table_top + p.rest_height
     for k in range(K):
         q = object_q_start[w, k]
         d = object_dof_start[w, k]
@@ -286,7 +288,7 @@ def sample_episodes_kernel(
             t = object_table[w, k]
             yaw_draw = wp.randf(state)
             if in_hand and k == 0:
-                base = arm_base_transform(t, gap, p.table_width, p.table_top, p.arm_mount, base_offset[w, t])
+                base = arm_base_transform(t, gap, p.layout, base_offset[w, t])
                 q7 = vec7()
                 for i in range(7):
                     q7[i] = p.ready_q[i]
@@ -295,13 +297,13 @@ def sample_episodes_kernel(
                 # Body x along the TCP x (across the gap), body z up: a half turn about the TCP x.
                 rot = wp.transform_get_rotation(tcp) * wp.quat(1.0, 0.0, 0.0, 0.0)
             else:
-                pos = wp.vec3(region_centre_x(t, gap, p.table_width) + ox[k], oy[k], rest_z)
+                pos = wp.vec3(region_centre_x(t, gap, p.layout) + arm_sign(t) * object_cut[0] + ox[k], oy[k], rest_z)
                 yaw = wp.where(yaw_draw < 0.5, 0.0, wp.PI)
                 if p.object_yaw_flip == 0:
                     yaw = symmetric(yaw_draw, p.object_yaw_noise)
                 rot = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw)
             g = goal_table[w, k]
-            goals[w, k] = wp.vec3(region_centre_x(g, gap, p.table_width) + gx[k], gy[k], rest_z + air_height[k])
+            goals[w, k] = wp.vec3(region_centre_x(g, gap, p.layout) + arm_sign(g) * goal_cut[0] + gx[k], gy[k], rest_z + air_height[k])
         for i in range(3):
             joint_q[q + i] = pos[i]
         for i in range(4):

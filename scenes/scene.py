@@ -32,12 +32,18 @@ the table top, 0.45 m in front of the base, fingers open and closing along the t
 class SceneConfig:
     """Geometry of one world. Lengths in metres, masses in kg."""
 
-    table_size: tuple[float, float, float] = (0.7, 2.0, 0.4)
-    """Table extent (x across the gap, y along it, height)."""
+    table_size: tuple[float, float, float] = (0.6, 2.0, 0.4)
+    """Table extent (x across the gap, y along it, height); reference code: 0.7 m - initial gap wide."""
     table_gap: float = 0.10
     """Default gap between the tables' inner edges; each world's gap is changed at reset."""
+    region_x: float = 0.35
+    """|x| of the arm bases, the object and goal regions and the TCP workspace box, which stay put
+    while the gap changes: only the tables move (the reference code's geometry)."""
+    bases_on_tables: bool = False
+    """True: bases, regions and workspace ride on the tables, centred on them, instead of staying at
+    ``region_x`` (this project's geometry before issue 10; see ``bimanual_newton.config.moving_bases``)."""
     arm_mount: tuple[float, float] = (0.0, -0.5)
-    """Arm 0's base on its table top, relative to the table centre (x, y). Arm 1's is the
+    """Arm 0's base on the table top, relative to its region centre (x, y). Arm 1's is the
     mirror image (0.0, +0.5) on the other table."""
     max_objects: int = 8
     """Object slots per world; unused slots are parked out of reach."""
@@ -59,6 +65,8 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.max_objects must be in [1, 16], got {self.max_objects}")
         if any(s <= 0.0 for s in self.object_size):
             raise ValueError(f"SceneConfig.object_size must be positive, got {self.object_size}")
+        if not 0.0 < self.region_x <= 2.0:
+            raise ValueError(f"SceneConfig.region_x must be in (0, 2] m, got {self.region_x}")
         if self.object_mass <= 0.0:
             raise ValueError(f"SceneConfig.object_mass must be > 0, got {self.object_mass}")
 
@@ -72,12 +80,26 @@ class SceneConfig:
         return (-1.0 if arm == 0 else 1.0) * (0.5 * gap + 0.5 * self.table_size[0])
 
     def region_centre_x(self, arm: int, gap=None):
-        """x of the centre of arm ``arm``'s object and goal regions (and TCP workspace) for a gap.
+        """x of the centre of arm ``arm``'s object and goal regions, TCP workspace and (with
+        ``arm_mount``) base for a gap: +-``region_x``, or the table centre if ``bases_on_tables``.
 
-        The one definition every layer uses (floats, or tensors of per-world gaps). Today the
-        regions sit on the table centre and move with the gap.
+        The one definition every layer uses (floats, or tensors of per-world gaps);
+        ``kernels.layout.region_centre_x`` is its device twin.
         """
-        return self.table_centre_x(arm, gap)
+        if self.bases_on_tables:
+            return self.table_centre_x(arm, gap)
+        gap = self.table_gap if gap is None else gap
+        return (-1.0 if arm == 0 else 1.0) * self.region_x + 0.0 * gap  # a tensor for tensor gaps
+
+    def region_cut(self, gap, extent_x: float, edge_margin: float):
+        """(outward shift of the centre, x extent) of a region ``extent_x`` wide centred on
+        ``region_centre_x``, cut where it would reach within ``edge_margin`` of the table's inner
+        edge (|x| = gap / 2): wide gaps eat into the fixed regions. Floats or tensors;
+        ``kernels.layout.region_cut`` is the device twin."""
+        gap = self.table_gap if gap is None else gap
+        cut = 0.5 * gap + edge_margin - (self.region_centre_x(1, gap) - 0.5 * extent_x)
+        cut = 0.5 * (cut + abs(cut))  # max(cut, 0) for floats and tensors
+        return 0.5 * cut, extent_x - cut
 
     def park_position(self, slot: int) -> tuple[float, float, float]:
         """Parking spot of object slot ``slot``: spaced out high above the scene."""
@@ -132,7 +154,7 @@ def arm_base_xform(config: SceneConfig, arm: int, gap: float, dx: float = 0.0, d
     sign = -1.0 if arm == 0 else 1.0
     yaw = -sign * math.pi / 2 + dyaw
     mx, my = config.arm_mount
-    x = config.table_centre_x(arm, gap) - sign * mx + dx * math.cos(yaw) - dy * math.sin(yaw)
+    x = config.region_centre_x(arm, gap) - sign * mx + dx * math.cos(yaw) - dy * math.sin(yaw)
     y = -sign * my + dx * math.sin(yaw) + dy * math.cos(yaw)
     return wp.transform(wp.vec3(x, y, config.table_top), wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw))
 
@@ -250,7 +272,7 @@ def resting_block_poses(config: SceneConfig, count: int, gap: float | None = Non
         # Long side along x (across the gap), as the hands grip and hand over blocks;
         # arm 1's rows are the mirror image of arm 0's (180 degrees about z).
         sign = 1.0 if arm == 0 else -1.0
-        poses[i, 0] = config.table_centre_x(arm, gap)
+        poses[i, 0] = config.region_centre_x(arm, gap)
         poses[i, 1] = sign * (row - 0.5 * (config.max_objects // NUM_ARMS - 1)) * 0.08
         poses[i, 2] = config.table_top + resting_height(config.object_size) + 1e-3
         poses[i, 6] = 1.0

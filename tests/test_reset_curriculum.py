@@ -93,8 +93,18 @@ def harness(scene):
     return Harness(scene)
 
 
+REGION_X = 0.35
+"""Reference code: bases, regions and workspace box centred at x = +-0.35 m whatever the gap."""
+
+
 def table_x(table, gap):
-    return np.where(np.asarray(table) == 0, -1.0, 1.0) * (0.5 * gap + 0.5 * SCENE.table_size[0])
+    """x of the region centre of ``table`` (fixed: the reference geometry)."""
+    return np.where(np.asarray(table) == 0, -1.0, 1.0) * REGION_X + 0.0 * np.asarray(gap)
+
+
+def region_abs_x(extent, gap, margin):
+    """(inner, outer) |x| bounds of a region ``extent`` wide at +-0.35, cut ``margin`` inside the table edge."""
+    return max(REGION_X - 0.5 * extent, 0.5 * gap + margin), REGION_X + 0.5 * extent
 
 
 def within_band(count, trials, p, sigmas=4.0):
@@ -297,14 +307,14 @@ def test_masked_reset_leaves_other_worlds_untouched(scene):
 
 
 # --- geometry --------------------------------------------------------------------------
-@pytest.mark.parametrize("count", [1.0, 3.5, 8.0])
-def test_block_and_goal_geometry(harness, count):
+@pytest.mark.parametrize("gap, count", [(0.10, 1.0), (0.10, 3.5), (0.30, 8.0), (0.30, 1.0)])
+def test_block_and_goal_geometry(harness, gap, count):
     task, cfg = TaskConfig(), CurriculumConfig()
     idx = harness.scene.indices
     for _ in range(2):
-        r = harness.reset(curriculum=(0.15, 0.5, count), task=task)
-        gap = r["table_gap"]
-        assert ((gap >= 0.15) & (gap <= 0.15 + cfg.gap_jitter + 1e-7)).all()
+        r = harness.reset(curriculum=(gap, 0.5, count), task=task)
+        gaps = r["table_gap"]
+        assert ((gaps >= gap) & (gaps <= gap + cfg.gap_jitter + 1e-7)).all()
         off = r["base_offset"]
         assert (np.abs(off[..., :2]) <= task.base_position_noise + 1e-7).all()
         assert (np.abs(off[..., 2]) <= task.base_yaw_noise + 1e-7).all()
@@ -316,13 +326,17 @@ def test_block_and_goal_geometry(harness, count):
                 assert np.allclose(pose[k], [*SCENE.park_position(k), 0, 0, 0, 1]) and np.allclose(goal[k], SCENE.park_position(k))
                 assert t[k] == -1 and g[k] == -1
             assert r["num_handovers"][w] == (t[:n] != g[:n]).sum()
-            dx = pose[:n, 0] - table_x(t[:n], gap[w])
-            assert (np.abs(dx) <= 0.5 * task.object_region[0] + 1e-5).all() and (np.abs(pose[:n, 1]) <= 0.5 * task.object_region[1] + 1e-5).all()
+            assert (np.sign(pose[:n, 0]) == np.where(t[:n] == 0, -1, 1)).all()
+            lo, hi = region_abs_x(task.object_region[0], gaps[w], task.table_edge_margin)
+            assert ((np.abs(pose[:n, 0]) >= lo - 1e-5) & (np.abs(pose[:n, 0]) <= hi + 1e-5)).all()
+            assert (np.abs(pose[:n, 1]) <= 0.5 * task.object_region[1] + 1e-5).all()
             assert np.allclose(pose[:n, 2], REST_Z) and np.allclose(pose[:n, 3:5], 0.0)
             yaw = yaw_of(pose[:n, 3:7])
             assert (np.minimum(np.abs(yaw), np.abs(np.abs(yaw) - math.pi)) < 1e-4).all()
-            gdx = goal[:n, 0] - table_x(g[:n], gap[w])
-            assert (np.abs(gdx) <= 0.5 * task.goal_region[0] + 1e-5).all() and (np.abs(goal[:n, 1]) <= 0.5 * task.goal_region[1] + 1e-5).all()
+            assert (np.sign(goal[:n, 0]) == np.where(g[:n] == 0, -1, 1)).all()
+            lo, hi = region_abs_x(task.goal_region[0], gaps[w], task.table_edge_margin)
+            assert ((np.abs(goal[:n, 0]) >= lo - 1e-5) & (np.abs(goal[:n, 0]) <= hi + 1e-5)).all()
+            assert (np.abs(goal[:n, 1]) <= 0.5 * task.goal_region[1] + 1e-5).all()
             assert ((goal[:n, 2] >= REST_Z - 1e-6) & (goal[:n, 2] <= REST_Z + task.goal_region[2] + 1e-6)).all()
             for i in range(n):
                 for j in range(i + 1, n):

@@ -136,7 +136,7 @@ def test_unmoved_objects_get_goals_inside_the_goal_region():
     out = relabel(batch, replay, RelabelConfig(mode="object", fraction=1.0), task, scene, g)
     unmoved = out.tokens[:, 1, 21:24]
     rx, ry, rz = task.goal_region
-    centre = 0.5 * (0.25 + scene.table_size[0])  # |x| of a table centre at gap 0.25
+    centre = 0.35  # |x| of the reference's fixed region centre; at gap 0.25 the region is not cut
     assert ((unmoved[:, 0].abs() - centre).abs() <= rx / 2 + 1e-6).all()
     assert (unmoved[:, 1].abs() <= ry / 2 + 1e-6).all()
     assert ((unmoved[:, 2] >= 0.02 - 1e-6) & (unmoved[:, 2] <= 0.02 + rz + 1e-6)).all()

@@ -87,11 +87,14 @@ def test_sampled_goals_lie_in_goal_region():
     air = torch.rand(n, k, generator=gen) < 0.5
     goals = sample_goals(table, gap, task, scene, air=air, generator=gen)
     rx, ry, rz = task.goal_region
-    # Region centre written out independently: table centre = +-(gap + table width) / 2.
-    centre = torch.where(table == 0, -1.0, 1.0) * 0.5 * (gap[:, None] + scene.table_size[0])
+    # Reference region written out independently: centred at x = +-0.35, cut 3 cm inside the table edge.
+    sign = torch.where(table == 0, -1.0, 1.0)
+    inner = torch.full((n, k), 0.35 - rx / 2).maximum(gap[:, None] / 2 + 0.03)
     rest = scene.object_size[1] / 2  # blocks lie on a 4 cm side: centre 2 cm above the top
     assert abs(goal_resting_height(scene) - rest) < 1e-9
-    assert ((goals[..., 0] - centre).abs() <= rx / 2 + 1e-6).all()
+    assert (torch.sign(goals[..., 0]) == sign).all()
+    assert ((goals[..., 0].abs() >= inner - 1e-6) & (goals[..., 0].abs() <= 0.35 + rx / 2 + 1e-6)).all()
+    centre = sign * 0.35
     assert (goals[..., 1].abs() <= ry / 2 + 1e-6).all()
     assert torch.allclose(goals[..., 2][~air], torch.full_like(goals[..., 2][~air], rest))
     assert ((goals[..., 2][air] >= rest) & (goals[..., 2][air] <= rest + rz + 1e-6)).all()

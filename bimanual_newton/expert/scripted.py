@@ -32,10 +32,9 @@ class ScriptedExpert:
         self.success_distance = cfg.task.success_distance
         self.rest_z = resting_height(cfg.scene.object_size)
         """Height of a resting block's centre (its 4 cm side is vertical)."""
-        self.table_width = cfg.scene.table_size[0]
-        self.arm_mount = cfg.scene.arm_mount
-        self.overreach = cfg.action.workspace_x[1] - 0.5 * self.table_width
-        """How far past its table's inner edge a TCP may go [m]."""
+        self.scene = cfg.scene
+        self.reach_towards_gap = cfg.action.workspace_x[1]
+        """How far from its region centre towards the gap a TCP may go [m]."""
         dev = self.device
         self._ar = torch.arange(n, device=dev)
         self._sign = torch.tensor([-1.0, 1.0], device=dev)
@@ -109,11 +108,12 @@ class ScriptedExpert:
         v.table = (v.pos[..., 0] > 0.0).long()  # (N, K) owning arm
         v.goal_table = (v.goal[..., 0] > 0.0).long()
         v.air = v.goal[..., 2] > self.rest_z + c.air_goal_height
-        centre = self._sign * (0.5 * gap[:, None] + 0.5 * self.table_width)  # (N, 2) own table centre x
+        centre = self.scene.region_centre_x(1, gap)[:, None] * self._sign  # (N, 2) own region centre x
         v.rest = torch.stack([centre, torch.zeros_like(centre), torch.full_like(centre, c.rest_height)], dim=-1)
-        mx, my = self.arm_mount  # arm 0's base on its table; arm 1's is the mirror image
+        mx, my = self.scene.arm_mount  # arm 0's base from its region centre; arm 1's is the mirror image
         v.base = torch.stack([centre - self._sign * mx, (-self._sign * my).expand_as(centre)], dim=-1)  # (N, 2, 2)
-        v.handover_grip = torch.clamp(0.5 * gap - self.overreach + 0.01, min=c.handover_grip)
+        closest = centre[:, 1] - self.reach_towards_gap  # (N,) nearest |x| a TCP reaches to the middle
+        v.handover_grip = torch.clamp(closest + 0.01, min=c.handover_grip)
         # Current block of each world.
         o = self.obj
         v.obj_pos = v.pos[self._ar, o]

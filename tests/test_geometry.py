@@ -1,0 +1,109 @@
+"""Scene geometry against the reference code's numbers: tables, arm bases and the TCP clip box.
+
+Kernels only (``kernels.layout.apply_world_layout``, ``kernels.actions.apply_actions``) on a scene of
+their own; nothing is stepped. Expected values are the reference's formulas written out here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from bimanual_newton.config import ActionConfig, EnvConfig, moving_bases
+from bimanual_newton.sim import table_layout
+from kernels.actions import apply_actions
+from kernels.layout import apply_world_layout
+from scenes.scene import SceneConfig, build_scene
+
+REF_BASE = ((-0.35, -0.5), (0.35, 0.5))
+"""Reference code: arm 0's base at (-0.35, -0.5) facing +y, arm 1's at (+0.35, +0.5) facing -y."""
+REF_TABLE_WIDTH = 0.7 - 0.10
+"""Reference code: tables are 0.7 m - the initial gap wide."""
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene(2, device="cpu")
+
+
+def layout_poses(scene, scene_config: SceneConfig, gaps, offsets):
+    """(table poses (N, 2, 7), base poses (N, 2, 7)) after the layout kernel for per-world gaps/offsets."""
+    idx = scene.indices
+    wp.launch(apply_world_layout, dim=(2, 2), device="cpu", inputs=[
+        wp.array([1, 1], dtype=wp.int32, device="cpu"), wp.array(gaps, dtype=wp.float32, device="cpu"),
+        wp.array(offsets, dtype=wp.vec3, device="cpu"), idx.table_joint, idx.arm_root_joint, table_layout(scene_config),
+    ], outputs=[scene.model.joint_X_p])
+    x = scene.model.joint_X_p.numpy()
+    return x[idx.table_joint.numpy()], x[idx.arm_root_joint.numpy()]
+
+
+def yaw_of(q):
+    return 2.0 * math.atan2(q[5], q[6])  # (x, y, z, qx, qy, qz, qw), a turn about z
+
+
+@pytest.mark.parametrize("gap", [0.10, 0.30])
+def test_bases_stay_put_and_tables_move(scene, gap):
+    offsets = [[(0.0, 0.0, 0.0)] * 2, [(0.02, -0.01, 0.05)] * 2]  # world 1: 2 cm forward, 1 cm right, 0.05 rad
+    tables, bases = layout_poses(scene, SceneConfig(), [gap, gap], offsets)
+    for w in range(2):
+        for arm, sign in ((0, -1.0), (1, 1.0)):
+            assert np.allclose(tables[w, arm, :3], [sign * 0.5 * (REF_TABLE_WIDTH + gap), 0.0, 0.2], atol=1e-6)
+    for arm, sign in ((0, -1.0), (1, 1.0)):
+        assert np.allclose(bases[0, arm, :3], [*REF_BASE[arm], 0.4], atol=1e-6)
+        facing = math.pi / 2 if arm == 0 else -math.pi / 2  # arm 0 faces +y
+        assert abs(math.remainder(yaw_of(bases[0, arm]) - facing, 2 * math.pi)) < 1e-5
+        # Offsets (forward, left) are in the arm's own (turned) frame.
+        yaw = facing + 0.05
+        forward, left = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+        expected = np.array(REF_BASE[arm]) + 0.02 * forward - 0.01 * left
+        assert np.allclose(bases[1, arm, :2], expected, atol=1e-6), (arm, bases[1, arm, :2], expected)
+        assert abs(math.remainder(yaw_of(bases[1, arm]) - facing - 0.05, 2 * math.pi)) < 1e-5
+
+
+def test_moving_bases_option_rides_on_the_tables(scene):
+    config = moving_bases()
+    for gap in (0.10, 0.30):
+        tables, bases = layout_poses(scene, config.scene, [gap, gap], [[(0.0, 0.0, 0.0)] * 2] * 2)
+        for arm, sign in ((0, -1.0), (1, 1.0)):
+            centre = sign * 0.5 * (0.7 + gap)
+            assert np.allclose(tables[0, arm, :2], [centre, 0.0], atol=1e-6)
+            assert np.allclose(bases[0, arm, :2], [centre, sign * 0.5], atol=1e-6)
+
+
+@pytest.mark.parametrize("gap", [0.10, 0.30])
+def test_tcp_clip_box_is_fixed_and_the_hands_meet_4cm_apart(gap):
+    """Full actions far past the box clip every TCP target to +-0.35 -+ 0.33 in x, +-0.2 in y, 0.02-0.32 up."""
+    cfg = EnvConfig()
+    a = cfg.action
+    n = 4
+    dev = "cpu"
+    tcp = np.zeros((n, 2, 7), np.float32)
+    tcp[..., 0] = [-0.35, 0.35]
+    tcp[..., 2] = 0.6
+    tcp[..., 6] = 1.0
+    signs = np.array([[1, 1, 1], [-1, -1, -1], [1, -1, 1], [-1, 1, -1]], np.float32)  # per world
+    actions = np.zeros((n, 8), np.float32)
+    for arm in range(2):
+        actions[:, 4 * arm: 4 * arm + 3] = signs
+    target = wp.array(tcp[..., :3] + signs[:, None, :] * 5.0, dtype=wp.vec3, device=dev)  # filter state far out too
+    q_start = wp.array(np.array([[0, 9], [18, 27], [36, 45], [54, 63]], np.int32), dtype=wp.int32, device=dev)
+    apply_actions(
+        actions=wp.array(actions, dtype=wp.float32, device=dev),
+        tcp_pose=wp.array(tcp, dtype=wp.transform, device=dev),
+        table_gap=wp.full(n, gap, dtype=wp.float32, device=dev), arm_q_start=q_start, max_step=5.0,
+        filter_weight=a.target_filter, workspace_lo=wp.vec3(a.workspace_x[0], a.workspace_y[0], a.workspace_z[0]),
+        workspace_hi=wp.vec3(a.workspace_x[1], a.workspace_y[1], a.workspace_z[1]),
+        layout=table_layout(cfg.scene), finger_travel=0.04, tcp_target=target,
+        joint_target_q=wp.zeros(72, dtype=wp.float32, device=dev),
+    )
+    t = target.numpy()
+    x_box = {0: (-0.68, -0.02), 1: (0.02, 0.68)}
+    for w in range(n):
+        for arm in range(2):
+            lo, hi = x_box[arm]
+            expected = [hi if signs[w, 0] > 0 else lo, 0.2 * signs[w, 1], 0.4 + (0.32 if signs[w, 2] > 0 else 0.02)]
+            assert np.allclose(t[w, arm], expected, atol=1e-5), (w, arm, t[w, arm], expected)
+    assert ActionConfig().workspace_x == (-0.33, 0.33)
