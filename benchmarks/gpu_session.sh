@@ -39,3 +39,11 @@ if [ "$mode" = "experts" ]; then
   run mixed8 --task mixed --objects 8
   for n in local1 handover1 mixed2 mixed4 mixed8; do echo "== demo $n"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
 fi
+if [ "$mode" = "sac" ]; then
+  # Issue 11: training at 4096 envs; the progress line carries env steps/s, updates/s, success, curricula.
+  # SAC_MINUTES (default 7) and SAC_ARGS pass through; resumes from /tmp/sac/checkpoint.pt when present.
+  resume=""; [ -f /tmp/sac/checkpoint.pt ] && resume="--resume /tmp/sac/checkpoint.pt"
+  timeout 580 python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-7}" --log-dir /tmp/sac \
+    --log-every 20 $resume ${SAC_ARGS:-} 2>&1 | grep -v "^Module" | tee "$OUT/sac.log" | tail -60
+  cp /tmp/sac/events.* "$OUT/" 2>/dev/null; ls -la /tmp/sac
+fi

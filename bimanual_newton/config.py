@@ -106,8 +106,19 @@ class TaskConfig:
     """Robot base offset (forward, left) per episode, uniform in +-this."""
     base_yaw_noise: float = 0.05
     """Robot base yaw per episode, uniform in +-this."""
-    start_in_hand_prob: float = 0.0
-    """Chance that object 0 starts held in its own arm's closed gripper."""
+    start_in_hand_prob: float = 0.2
+    """Chance that object 0 starts held in its own arm's closed gripper (reference code: 0.2)."""
+    start_pose: str = "random"
+    """Arm joint angles at the start of an episode: ``"random"`` (reference) one row per arm of a set
+    of reachable configurations solved at start-up (``bimanual_newton.episodes.start_poses``);
+    ``"ready"``: always ``scenes.scene.READY_Q``."""
+    start_pose_count: int = 256
+    """Candidate TCP targets of the ``"random"`` set (the unconverged ones are dropped)."""
+    start_tcp_region: tuple[float, float] = (0.4, 0.3)
+    """(x, y) extent of the start TCP targets, centred on the region centre, like ``object_region``
+    (so the two hands start at least 0.3 m apart)."""
+    start_tcp_height: tuple[float, float] = (0.12, 0.32)
+    """Start TCP height range above the table top: a held block clears the blocks on the table."""
     hide_partner_arm: bool = False
     """Human-robot mode (paper Sec. IV-D): zero arm 1's state in every observation."""
 
@@ -132,6 +143,14 @@ class TaskConfig:
             raise ValueError(f"TaskConfig.placement_tries must be in [1, 10000], got {self.placement_tries}")
         if not 0 <= self.placement_restarts <= 1000:
             raise ValueError(f"TaskConfig.placement_restarts must be in [0, 1000], got {self.placement_restarts}")
+        if self.start_pose not in ("random", "ready"):
+            raise ValueError(f"TaskConfig.start_pose must be 'random' or 'ready', got {self.start_pose!r}")
+        if not 1 <= self.start_pose_count <= 65536:
+            raise ValueError(f"TaskConfig.start_pose_count must be in [1, 65536], got {self.start_pose_count}")
+        lo, hi = self.start_tcp_height
+        if not 0.0 < lo <= hi <= 1.0 or any(v <= 0.0 for v in self.start_tcp_region):
+            raise ValueError(f"TaskConfig.start_tcp_height must be 0 < low <= high <= 1 and start_tcp_region positive, "
+                             f"got {self.start_tcp_height}, {self.start_tcp_region}")
         if self.air_goal_rule not in ("episode", "object"):
             raise ValueError(f"TaskConfig.air_goal_rule must be 'episode' or 'object', got {self.air_goal_rule!r}")
         if not 0 <= self.air_goal_max_objects <= 16:

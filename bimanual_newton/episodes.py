@@ -7,12 +7,16 @@ scene and task configs, once per env.
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
+from kernels.ik import solve_start_poses_kernel
 from kernels.reset import AIR_PER_EPISODE, AIR_PER_OBJECT, FALLBACK_GOAL, FALLBACK_OBJECT, MAX_OBJECTS, EpisodeSampling
-from scenes.layout import resting_height
-from scenes.scene import READY_Q, SceneConfig
+from scenes.layout import ARM_JOINTS, resting_height
+from scenes.panda import JOINT_LOWER, JOINT_UPPER
+from scenes.scene import READY_Q, SceneConfig, arm_base_xform
 
+from .arm_ik import down_rotation_in_base
 from .config import EnvConfig
 from .sim import table_layout
 
@@ -24,6 +28,51 @@ def block_extent(scene: SceneConfig) -> tuple[float, float, float]:
     """
     s = scene.object_size
     return (s[2], s[0], s[1])
+
+
+START_POSE_TOLERANCE = (1e-3, 1e-2)
+"""A start-pose candidate is kept when its IK solution is this close to its target (m, rad)."""
+
+
+def start_tcp_targets(config: EnvConfig) -> np.ndarray:
+    """(S, 3) TCP targets of arm 0, uniform in the start region above its table (world frame, nominal gap)."""
+    scene, task = config.scene, config.task
+    rng = np.random.default_rng(config.seed)
+    ex, ey = task.start_tcp_region
+    lo, hi = task.start_tcp_height
+    u = rng.random((task.start_pose_count, 3))
+    x = scene.region_centre_x(0) + ex * (u[:, 0] - 0.5)
+    return np.stack([x, ey * (u[:, 1] - 0.5), scene.table_top + lo + (hi - lo) * u[:, 2]], axis=1).astype(np.float32)
+
+
+def start_poses(config: EnvConfig, *, dh: wp.array, tcp_in_link7: wp.transform, device=None) -> np.ndarray:
+    """(S, 7) arm joint angles the episodes start from (``TaskConfig.start_pose``).
+
+    ``"ready"``: one row, READY_Q. ``"random"``: the reference's set of reachable configurations,
+    built here once: TCP targets uniform in the start region (:func:`start_tcp_targets`), pointing
+    down, each solved by DLS IK from the ready pose; candidates that do not converge within
+    ``START_POSE_TOLERANCE`` are dropped. Rows are in the arm's own frame, so arm 1 uses them too
+    (the mirror image).
+    """
+    if config.task.start_pose == "ready":
+        return np.array([READY_Q[:ARM_JOINTS]], dtype=np.float32)
+    base = arm_base_xform(config.scene, 0, config.scene.table_gap)
+    targets = start_tcp_targets(config)
+    n = len(targets)
+    poses = wp.zeros((n, ARM_JOINTS), dtype=wp.float32, device=device)
+    errors = wp.zeros((n, 2), dtype=wp.float32, device=device)
+    wp.launch(solve_start_poses_kernel, dim=n, device=device, inputs=[
+        base, wp.array(targets, dtype=wp.vec3, device=device), wp.transform_get_rotation(base) * down_rotation_in_base(),
+        wp.array(READY_Q[:ARM_JOINTS], dtype=wp.float32, device=device), dh, tcp_in_link7,
+        wp.array(JOINT_LOWER, dtype=wp.float32, device=device), wp.array(JOINT_UPPER, dtype=wp.float32, device=device),
+        0.05, 200,
+    ], outputs=[poses, errors])
+    err = errors.numpy()
+    ok = (err[:, 0] < START_POSE_TOLERANCE[0]) & (err[:, 1] < START_POSE_TOLERANCE[1])
+    if ok.sum() < max(1, n // 2):
+        raise RuntimeError(f"only {int(ok.sum())} of {n} start poses converged; check TaskConfig.start_tcp_region/"
+                           f"start_tcp_height {config.task.start_tcp_region}/{config.task.start_tcp_height}")
+    return poses.numpy()[ok]
 
 
 def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array, tcp_in_link7: wp.transform,
@@ -56,6 +105,7 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     p.object_extent = wp.vec3(*block_extent(scene))
     p.park_position = park_position
     p.ready_q = wp.array(READY_Q, dtype=wp.float32, device=device)
+    p.start_poses = wp.array(start_poses(config, dh=dh, tcp_in_link7=tcp_in_link7, device=device), dtype=wp.float32, device=device)
     p.dh = dh
     p.tcp_in_link7 = tcp_in_link7
     return p

@@ -172,3 +172,35 @@ def compute_tcp_pose(
     for i in range(7):
         q[i] = joint_q[start + i]
     tcp_pose[w, arm] = panda_tcp(joint_X_p[arm_root_joint[w, arm]], q, dh, tcp_in_link7)
+
+
+@wp.kernel
+def solve_start_poses_kernel(
+    base: wp.transform,  # arm 0's nominal base pose
+    tcp_target_pos: wp.array[wp.vec3],  # (S,) world frame [m]
+    tcp_target_rot: wp.quat,  # world frame (pointing down)
+    start_q: wp.array[wp.float32],  # (7,) first estimate (the ready pose)
+    dh: wp.array[wp.vec3],
+    tcp_in_link7: wp.transform,
+    joint_lower: wp.array[wp.float32],
+    joint_upper: wp.array[wp.float32],
+    damping: float,
+    iterations: int,
+    # outputs
+    poses: wp.array2d[wp.float32],  # (S, 7) joint angles
+    errors: wp.array2d[wp.float32],  # (S, 2) remaining position [m] and orientation [rad] error
+):
+    """One thread per candidate: DLS from the ready pose to a TCP target, no step cap (start-up only)."""
+    s = wp.tid()
+    q = vec7()
+    for i in range(7):
+        q[i] = start_q[i]
+    for _it in range(iterations):
+        dq = dls_step(base, q, dh, tcp_in_link7, tcp_target_pos[s], tcp_target_rot, damping)
+        for i in range(7):
+            q[i] = wp.clamp(q[i] + dq[i], joint_lower[i], joint_upper[i])
+    tcp = panda_tcp(base, q, dh, tcp_in_link7)
+    errors[s, 0] = wp.length(wp.transform_get_translation(tcp) - tcp_target_pos[s])
+    errors[s, 1] = wp.length(orientation_error(tcp_target_rot, wp.transform_get_rotation(tcp)))
+    for i in range(7):
+        poses[s, i] = q[i]

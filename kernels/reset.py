@@ -125,6 +125,7 @@ class EpisodeSampling:
     object_extent: wp.vec3  # block extent in its body frame (long side along x) [m]
     park_position: wp.array[wp.vec3]  # (K,)
     ready_q: wp.array[wp.float32]  # (ARM_COORDS - 1,) READY_Q: 7 arm angles, finger coordinate
+    start_poses: wp.array2d[wp.float32]  # (S, 7) arm angles an episode starts from, one row drawn per arm
     dh: wp.array[wp.vec3]  # (7,) modified DH rows
     tcp_in_link7: wp.transform
 
@@ -212,6 +213,10 @@ def sample_episodes_kernel(
     in_hand = wp.randf(state) < p.start_in_hand_prob
     object_stream = wp.randi(state)
     goal_stream = wp.randi(state)
+    start_pose = wp.vec2i(0, 0)
+    if p.start_poses.shape[0] > 1:  # a single row (the ready pose) draws nothing
+        for arm in range(NUM_ARMS):
+            start_pose[arm] = wp.randi(state, 0, p.start_poses.shape[0])
 
     # Tables, then spaced positions (offsets from the regions' centres, cut at the tables' inner edges).
     object_cut = region_cut(gap, p.object_region[0], p.edge_margin, p.layout)
@@ -291,7 +296,7 @@ def sample_episodes_kernel(
                 base = arm_base_transform(t, gap, p.layout, base_offset[w, t])
                 q7 = vec7()
                 for i in range(7):
-                    q7[i] = p.ready_q[i]
+                    q7[i] = p.start_poses[start_pose[t], i]
                 tcp = panda_tcp(base, q7, p.dh, p.tcp_in_link7)
                 pos = wp.transform_get_translation(tcp)
                 # Body x along the TCP x (across the gap), body z up: a half turn about the TCP x.
@@ -313,8 +318,8 @@ def sample_episodes_kernel(
         q = arm_q_start[w, arm]
         d = arm_dof_start[w, arm]
         for i in range(ARM_JOINTS):
-            joint_q[q + i] = p.ready_q[i]
-            joint_target_q[q + i] = p.ready_q[i]
+            joint_q[q + i] = p.start_poses[start_pose[arm], i]
+            joint_target_q[q + i] = p.start_poses[start_pose[arm], i]
         held = in_hand and object_table[w, 0] == arm
         finger = wp.where(held, 0.5 * p.object_extent[1], p.ready_q[FINGER_Q])
         target = wp.where(held, 0.0, p.ready_q[FINGER_Q])
@@ -349,7 +354,7 @@ def sample_episodes(
     """Draw new episodes for the worlds in ``reset_mask`` and write their start state.
 
     Writes the layout (``table_gap``, ``base_offset``, ``object_active``), the episode arrays and the
-    start state (arms at READY_Q, blocks, all at rest; arm and finger targets). Does not pose
+    start state (arms at a drawn start pose, blocks, all at rest; arm and finger targets). Does not pose
     tables and bases nor recompute ``body_q``.
     """
     wp.launch(sample_episodes_kernel, dim=reset_mask.shape[0], device=reset_mask.device, inputs=[

@@ -13,7 +13,7 @@ from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfi
 from bimanual_newton.spaces import ACTION_DIM
 from kernels.task import END_NONE, END_NONFINITE, END_TIME_LIMIT
 
-LONG_EPISODES = TaskConfig(steps_per_object=1000, idle_steps=1000)
+LONG_EPISODES = TaskConfig(steps_per_object=1000, idle_steps=1000, start_pose="ready", start_in_hand_prob=0.0)
 
 
 @pytest.fixture(scope="module")

@@ -66,7 +66,7 @@ def test_observation_buffers_read_the_state(hide_partner_arm):
     write(env, "goals", goals)
     q = env.sim.state_0.joint_q.numpy()
     flip = idx.object_q_start.numpy()[1, 2] + np.arange(3, 7)
-    q[flip] = -q[flip]  # the same rotation
+    q[flip] = -np.abs(q[flip])  # a rotation stored with w < 0 (a yaw-0 or yaw-pi block: |qz| or |qw| is 1)
     env.sim.state_0.joint_q.assign(q)
     obs = env.refresh_observations()
 

@@ -225,7 +225,8 @@ def test_spacing_rule_goals_and_blocks(scene, opposite):
             n = r["num_objects"][w]
             assert n == 8
             bad_goals = spaced(r["goals"][w, :, :2], r["goal_table"][w], n, task.goal_spacing)
-            bad_blocks = spaced(r["pose"][w, :, :2], r["object_table"][w], n, task.object_spacing)
+            on_table = np.where(r["pose"][w, :, 2] < REST_Z + 1e-3, r["object_table"][w], -1)  # not in a hand
+            bad_blocks = spaced(r["pose"][w, :, :2], on_table, n, task.object_spacing)
             assert not bad_goals, (i, w, bad_goals)
             assert not bad_blocks, (i, w, bad_blocks)
         assert episodes.placement_fallbacks(sampling) == {"goals": 0, "objects": 0}
@@ -234,7 +235,7 @@ def test_spacing_rule_goals_and_blocks(scene, opposite):
 def test_spacing_rule_fallback_is_counted(harness):
     """A rule that cannot hold (4 blocks, spacing wider than the region, no restarts) falls back and counts it."""
     task = replace(TaskConfig(), goal_spacing=(0.5, 0.5), object_spacing=(0.5, 0.5), placement_tries=3,
-                   placement_restarts=0)
+                   placement_restarts=0, start_in_hand_prob=0.0)
     r = harness.reset(curriculum=(0.1, 0.5, 4.0), task=task)
     counts = episodes.placement_fallbacks(harness.sampling)
     assert counts["goals"] == N * 2 and counts["objects"] == N * 2, counts  # 2 per table fit only one each
@@ -243,12 +244,13 @@ def test_spacing_rule_fallback_is_counted(harness):
 
 def test_block_yaw_is_zero_or_pi(harness):
     """Default (object_yaw="flip"): yaw 0 or pi, each about half the time; "noise" keeps the old +-range."""
-    yaws = np.concatenate([yaw_of(harness.reset(curriculum=(0.1, 0.5, 4.0))["pose"][:, :4, 3:7]).ravel()
+    task = replace(TaskConfig(), start_in_hand_prob=0.0)
+    yaws = np.concatenate([yaw_of(harness.reset(curriculum=(0.1, 0.5, 4.0), task=task)["pose"][:, :4, 3:7]).ravel()
                            for _ in range(2)])
     flipped = np.abs(np.abs(yaws) - math.pi) < 1e-4
     assert (flipped | (np.abs(yaws) < 1e-4)).all(), yaws[~flipped][:8]
     assert within_band(flipped.sum(), yaws.size, 0.5)
-    task = replace(TaskConfig(), object_yaw="noise", object_spacing=(0.24, 0.1))
+    task = replace(TaskConfig(), object_yaw="noise", object_spacing=(0.24, 0.1), start_in_hand_prob=0.0)
     yaws = yaw_of(harness.reset(curriculum=(0.1, 0.5, 4.0), task=task)["pose"][:, :4, 3:7])
     assert (np.abs(yaws) <= task.object_yaw_noise + 1e-5).all() and np.abs(yaws).max() > 0.5 * task.object_yaw_noise
 
@@ -309,7 +311,7 @@ def test_masked_reset_leaves_other_worlds_untouched(scene):
 # --- geometry --------------------------------------------------------------------------
 @pytest.mark.parametrize("gap, count", [(0.10, 1.0), (0.10, 3.5), (0.30, 8.0), (0.30, 1.0)])
 def test_block_and_goal_geometry(harness, gap, count):
-    task, cfg = TaskConfig(), CurriculumConfig()
+    task, cfg = replace(TaskConfig(), start_in_hand_prob=0.0), CurriculumConfig()  # blocks on the tables
     idx = harness.scene.indices
     for _ in range(2):
         r = harness.reset(curriculum=(gap, 0.5, count), task=task)
@@ -346,16 +348,18 @@ def test_block_and_goal_geometry(harness, gap, count):
                         d = np.abs(goal[i, :2] - goal[j, :2])
                         assert d[0] >= L - 1e-5 or d[1] >= W - 1e-5, (w, i, j, d)
         q, qd, tq = r["joint_q"], r["joint_qd"], r["joint_target_q"]
-        arm_q = q[idx.arm_q_start.numpy()[..., None] + np.arange(9)]
-        assert np.allclose(arm_q, [*READY_Q, READY_Q[7]])
-        assert np.allclose(tq[idx.arm_q_start.numpy()[..., None] + np.arange(9)], [*READY_Q, READY_Q[7]])
+        arm_q = q[idx.arm_q_start.numpy()[..., None] + np.arange(9)]  # (N, 2, 9)
+        poses = harness.sampling.start_poses.numpy()
+        row = np.abs(arm_q[..., None, :7] - poses).max(-1).argmin(-1)  # (N, 2) nearest start pose
+        assert np.allclose(arm_q[..., :7], poses[row]) and np.allclose(arm_q[..., 7:], READY_Q[7])
+        assert np.allclose(tq[idx.arm_q_start.numpy()[..., None] + np.arange(9)], arm_q)
         assert (qd[idx.arm_dof_start.numpy()[..., None] + np.arange(9)] == 0).all()
         assert (qd[idx.object_dof_start.numpy()[..., None] + np.arange(6)] == 0).all()
 
 
 def test_single_block_covers_the_region(harness):
     """One block (and goal) is uniform over the whole region: range and standard deviation."""
-    task = TaskConfig()
+    task = replace(TaskConfig(), start_in_hand_prob=0.0)
     dx, dy, gx = [], [], []
     for _ in range(6):
         r = harness.reset(curriculum=(0.1, 0.5, 1.0), task=task)
@@ -369,7 +373,7 @@ def test_single_block_covers_the_region(harness):
 
 
 def test_start_in_hand(harness):
-    """Object 0 sits at its arm's ready TCP (numpy DH from tests.test_panda on scenes.scene.arm_base_xform)."""
+    """Object 0 sits at its arm's start TCP (numpy DH from tests.test_panda on scenes.scene.arm_base_xform)."""
     task = replace(TaskConfig(), start_in_hand_prob=1.0)
     r = harness.reset(curriculum=(0.2, 0.5, 3.0), task=task)
     starts = harness.scene.indices.arm_q_start.numpy()
@@ -377,7 +381,7 @@ def test_start_in_hand(harness):
         arm = r["object_table"][w, 0]
         dx, dy, dyaw = r["base_offset"][w, arm]
         base = np.array(list(arm_base_xform(SCENE, arm, float(r["table_gap"][w]), float(dx), float(dy), float(dyaw))))
-        tcp = numpy_tcp(_pose_matrix(base), np.array(READY_Q[:7]))
+        tcp = numpy_tcp(_pose_matrix(base), r["joint_q"][starts[w, arm] + np.arange(7)].astype(np.float64))
         pose = r["pose"][w, 0]
         assert np.abs(pose[:3] - tcp[:3, 3]).max() < 1e-4
         R = _pose_matrix(pose)[:3, :3]
