@@ -148,3 +148,47 @@ def test_unmoved_objects_get_goals_inside_the_goal_region():
     # "future" gives the unmoved block its own position instead.
     fut = relabel(batch, replay, RelabelConfig(mode="future", fraction=1.0), task, scene, g)
     assert torch.allclose(fut.tokens[:, 1, 21:24], torch.tensor([-0.4, -0.1, 0.02]).expand(1024, 3))
+
+
+def test_n_step_returns_by_hand():
+    """n = 3, γ = 0.5 on a 1-block episode (goal x = 1) of 4 steps, the env terminating after the
+    last; a relabelled transition gets rewards of its own goal and never terminates; a truncated
+    episode still bootstraps; nothing is summed across an episode boundary."""
+    from dataclasses import replace
+
+    from train.relabel import n_step, with_goals
+
+    task = TaskConfig(success_distance=0.05)
+    replay = ReplayBuffer(ReplayConfig(capacity=2 * 8), num_envs=2, max_objects=1, device="cpu")
+    x_after = [[0.0, 0.0, 1.0, 1.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, 0.0]]  # object x after step s, per world
+    ends = [{3: "terminated"}, {1: "truncated"}]
+    for s in range(6):
+        tokens, next_tokens = torch.zeros(2, 1, 24), torch.zeros(2, 1, 24)
+        tokens[..., 21], next_tokens[..., 21] = 1.0, 1.0  # goal x = 1
+        tokens[..., 0] = s  # tag
+        for w in range(2):
+            next_tokens[w, 0, 14] = x_after[w][s]
+        term = torch.tensor([ends[w].get(s) == "terminated" for w in range(2)])
+        trunc = torch.tensor([ends[w].get(s) == "truncated" for w in range(2)])
+        reward = torch.tensor([0.0 if x_after[w][s] == 1.0 else -1.0 for w in range(2)])
+        replay.add(tokens, torch.ones(2, 1), torch.zeros(2, 8), reward, next_tokens, term, trunc,
+                   torch.full((2,), RUNNING, dtype=torch.int32), torch.full((2,), 0.3))
+    batch = replay.gather(torch.tensor([0, 2, 1, 0]), torch.tensor([0, 0, 0, 1]))
+    # Transition 2 (world 0, t = 1) relabelled to goal x = 0: rewards 0 (s=1), -1 (s=2), -1 (s=3).
+    goals = batch.tokens[..., 21:].clone()
+    goals[2] = 0.0
+    relabelled = torch.tensor([False, False, True, False])
+    batch = replace(batch, tokens=with_goals(batch.tokens, goals, batch.mask),
+                    next_tokens=with_goals(batch.next_tokens, goals, batch.mask),
+                    reward=torch.tensor([-1.0, 0.0, 0.0, -1.0]), relabelled=relabelled)
+    out = n_step(batch, replay, 3, 0.5, task)
+    # t=0, world 0: -1 + 0.5 (-1) + 0.25 (0) = -1.5, s' after step 2, γ^3.
+    # t=2, world 0: 0 + 0.5 (0), terminated at step 3: stop there (step 4 is the next episode).
+    # t=1, world 0, relabelled: 0 + 0.5 (-1) + 0.25 (-1) = -0.75, never terminal.
+    # t=0, world 1: -1 + 0.5 (0), truncated after step 1: bootstrap from its final obs, γ^2.
+    assert torch.allclose(out.reward, torch.tensor([-1.5, 0.0, -0.75, -1.0]))
+    assert torch.equal(out.terminated, torch.tensor([0.0, 1.0, 0.0, 0.0]))
+    assert torch.allclose(out.discount, torch.tensor([0.125, 0.25, 0.125, 0.25]))
+    assert out.next_tokens[:, 0, 14].tolist() == [1.0, 1.0, 1.0, 1.0]
+    assert torch.equal(out.next_tokens[2, 0, 21:], torch.zeros(3)), "s' keeps the relabelled goal"
+    assert n_step(batch, replay, 1, 0.5, task) is batch

@@ -76,7 +76,12 @@ class MaskedSelfAttention(nn.Module):
         """x (N, K, W); attend (N, K) bool, True for keys that may be attended to."""
         n, k, w = x.shape
         q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, key, v, attn_mask=attend[:, None, None, :])
+        if x.device.type == "cpu":
+            # The same softmax(q k^T / sqrt(d)) v by hand: CPU's fused kernel costs far more at K <= 16.
+            scores = (q @ key.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
+            y = scores.masked_fill(~attend[:, None, None, :], float("-inf")).softmax(-1) @ v
+        else:
+            y = F.scaled_dot_product_attention(q, key, v, attn_mask=attend[:, None, None, :])
         return self.out(y.transpose(1, 2).reshape(n, k, w))
 
 

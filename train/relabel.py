@@ -89,4 +89,38 @@ def relabel(batch: Batch, replay: ReplayBuffer, config: RelabelConfig, task: Tas
         next_tokens=with_goals(batch.next_tokens, goals, batch.mask),
         reward=torch.where(chosen, reward, batch.reward),
         terminated=torch.where(chosen, torch.zeros_like(batch.terminated), batch.terminated),
+        relabelled=chosen,
     )
+
+
+def n_step(batch: Batch, replay: ReplayBuffer, n: int, gamma: float, task: TaskConfig) -> Batch:
+    """The batch's one-step transitions extended to n-step ones, after relabelling (new Batch).
+
+    For a transition at step t it adds ``γ^j r_{t+j}`` for j = 1 .. n-1 while t + j is a stored step
+    of the same episode and no earlier step terminated; each r_{t+j} is recomputed by the env's rule
+    on the batch's (possibly relabelled) goals, so hindsight goals get their own n-step returns.
+    s' becomes the observation after the last step taken (k <= n steps), ``discount`` = γ^k; an
+    episode's end by truncation still bootstraps. A relabelled transition never terminates (as
+    in :func:`relabel`); an original one terminates when the env terminated at a step taken.
+    """
+    if n <= 1:
+        return batch
+    mask = batch.mask
+    goals = batch.tokens[..., spaces.TOKEN_GOAL]
+    relabelled = batch.relabelled if batch.relabelled is not None else torch.zeros_like(batch.reward, dtype=torch.bool)
+    left = replay.steps_left(batch.row, batch.world)
+    ret, next_tokens, terminated = batch.reward, batch.next_tokens, batch.terminated
+    discount = torch.full_like(ret, gamma)
+    going = terminated == 0.0
+    for j in range(1, n):
+        row = (batch.row + j) % replay.rows
+        ok = going & (left >= j)
+        nt = with_goals(replay.next_tokens[row, batch.world], goals, mask)
+        r, _ = compute_reward(object_positions(nt), goals, mask, task)
+        term = replay.terminated[row, batch.world] & ~relabelled
+        ret = torch.where(ok, ret + discount * r, ret)
+        next_tokens = torch.where(ok[:, None, None], nt, next_tokens)
+        terminated = torch.where(ok, term.float(), terminated)
+        discount = torch.where(ok, discount * gamma, discount)
+        going = ok & ~term
+    return replace(batch, reward=ret, next_tokens=next_tokens, terminated=terminated, discount=discount)

@@ -54,6 +54,8 @@ class Batch:
     gap: torch.Tensor  # (B,) table gap of the episode [m]
     row: torch.Tensor  # (B,) long, where it came from
     world: torch.Tensor  # (B,) long
+    discount: torch.Tensor | None = None  # (B,) gamma^k of an n-step target over k steps (None: gamma)
+    relabelled: torch.Tensor | None = None  # (B,) bool, goals replaced by relabelling (None: none)
 
 
 class ReplayBuffer:
@@ -146,6 +148,11 @@ class ReplayBuffer:
         u = torch.rand(row.shape, device=self.device, generator=generator)
         offset = (u * (last - t + 1).float()).long().clamp(max=last - t)
         return (row + offset) % self.rows
+
+    def steps_left(self, row: torch.Tensor, world: torch.Tensor) -> torch.Tensor:
+        """(B,) stored steps after each (row, world) in its episode: ``last - t`` (0 at its last step)."""
+        t = self.step[row, world]
+        return (self.last_step[world, self.slot[row, world]] - t).clamp(min=0)
 
     def state_dict(self) -> dict:
         return {"rows": self.rows, "num_envs": self.num_envs}

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .relabel import RelabelConfig, relabel
+from .relabel import RelabelConfig, n_step, relabel
 from .replay import ReplayBuffer
 from .sac import SAC
 
@@ -116,7 +116,8 @@ class Runner:
     def update(self) -> dict[str, torch.Tensor]:
         batch = self.replay.sample(self.agent.config.batch_size, self.generator)
         batch = relabel(batch, self.replay, self.relabel_config, self.task, self.scene, self.generator)
-        return self.agent.update(batch)
+        sac = self.agent.config
+        return self.agent.update(n_step(batch, self.replay, sac.n_step, sac.gamma, self.task))
 
     def run(self) -> dict:
         """Train; returns the last logged scalars."""

@@ -46,6 +46,8 @@ class SACConfig:
     initial_alpha: float = 0.0035
     target_entropy_per_dim: float = -1.0
     """Target entropy = this times the action dimension (8)."""
+    n_step: int = 1
+    """Critic targets over n env steps of the same episode (rewards recomputed after relabelling)."""
     actor_every: int = 1
     """Actor and alpha step every this many critic steps."""
     grad_clip: float = 0.0
@@ -62,8 +64,9 @@ class SACConfig:
                              ("initial_alpha", 1e-8, 10.0), ("huber_delta", 0.0, 1e6), ("grad_clip", 0.0, 1e6)):
             if not lo <= getattr(self, name) <= hi:
                 raise ValueError(f"SACConfig.{name} must be in [{lo}, {hi}], got {getattr(self, name)}")
-        if self.batch_size < 1 or self.actor_every < 1:
-            raise ValueError(f"SACConfig.batch_size and actor_every must be >= 1, got {self.batch_size}, {self.actor_every}")
+        if self.batch_size < 1 or self.actor_every < 1 or self.n_step < 1:
+            raise ValueError(f"SACConfig.batch_size, actor_every and n_step must be >= 1, got {self.batch_size}, "
+                             f"{self.actor_every}, {self.n_step}")
 
 
 def td_error_loss(q: torch.Tensor, target: torch.Tensor, huber_delta: float) -> torch.Tensor:
@@ -78,7 +81,8 @@ def critic_target(batch: Batch, policy: Policy, target_critic: Critic, alpha: to
         next_action, next_log_pi = policy(batch.next_tokens, batch.mask)
         q1, q2 = target_critic(batch.next_tokens, batch.mask, next_action)
         next_value = torch.minimum(q1, q2) - alpha * next_log_pi
-        return batch.reward + gamma * (1.0 - batch.terminated) * next_value
+        discount = gamma if batch.discount is None else batch.discount
+        return batch.reward + discount * (1.0 - batch.terminated) * next_value
 
 
 def critic_loss(batch: Batch, policy: Policy, critic: Critic, target_critic: Critic, alpha: torch.Tensor,
@@ -109,8 +113,7 @@ def alpha_loss(log_alpha: torch.Tensor, log_pi: torch.Tensor, target_entropy: fl
 @torch.no_grad()
 def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float):
     """θ' <- (1 - τ) θ' + τ θ."""
-    for t, s in zip(target.parameters(), source.parameters()):
-        t.lerp_(s, tau)
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
 
 
 class SAC:
@@ -125,7 +128,8 @@ class SAC:
         self.log_alpha = torch.tensor(float(torch.log(torch.tensor(config.initial_alpha))), device=self.device,
                                       requires_grad=True)
         self.target_entropy = config.target_entropy_per_dim * spaces.ACTION_DIM
-        fused = {"fused": True} if config.fused_adam and self.device.type == "cuda" else {}
+        # Fused kernels on CUDA when asked; else the multi-tensor path (fewer small ops, faster on CPU).
+        fused = {"fused": True} if config.fused_adam and self.device.type == "cuda" else {"foreach": True}
         self.actor_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.lr, **fused)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.lr, **fused)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.lr)
