@@ -90,3 +90,28 @@ def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
         print(mode, results[mode], "cpu s", time.process_time() - start)
     assert results["object"] >= 0.9, results
     assert results["object"] > results["none"] + 0.2, results
+
+
+def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
+    """Runner.evaluate: one deterministic episode per world, tabled by (objects, handovers); with the
+    scripted solver as the policy every world succeeds; training statistics are left as they were."""
+    from train.cli import build_configs, build_runner, parse_args
+
+    yaml = tmp_path / "toy.yaml"
+    yaml.write_text("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
+                    "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, log_every: 1, eval_every: 2}\n"
+                    "toy: {scene: {max_objects: 2}}\n")
+    args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "32", "--max-iterations", "4",
+                       "--log-dir", str(tmp_path), "--config", str(yaml)])
+    runner = build_runner(build_configs(args))
+    scalars = runner.run()
+    assert "eval/success" in scalars and ("eval/n1_h0" in scalars or "eval/n1_h1" in scalars)
+    env = runner.env
+    stats = env.episode_stats.clone()
+    runner.agent.act = lambda tokens, mask, deterministic=False: scripted_actions(env._obs, env.config)
+    table = runner.evaluate()
+    assert table[..., 1].sum() == 32 and table[..., 0].sum() == 32
+    assert table[1, :2, 1].sum() == 32 and table[1, 1, 1] > table[1, 0, 1] > 0  # opposite goals at 0.8
+    assert torch.equal(env.episode_stats, stats)
+    # The replay cut its episodes at the evaluation's reset: the next step starts a new one.
+    assert (runner.replay._t == 0).all()

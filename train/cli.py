@@ -45,6 +45,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--updates-per-iteration", type=int, help="gradient updates per env step of all worlds")
     p.add_argument("--capacity", type=int, help="replay transitions (default 4e6)")
     p.add_argument("--log-every", type=int, help="iterations between progress lines")
+    p.add_argument("--eval-every", type=int, help="iterations between deterministic evaluation episodes (0: none)")
     p.add_argument("--checkpoint-minutes", type=float, help="minutes between checkpoints (default 10)")
     p.add_argument("--compile", action="store_true", default=None, help="torch.compile the networks")
     p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (CUDA)")
@@ -66,7 +67,8 @@ def build_configs(args: argparse.Namespace) -> dict:
         "train": {"env": args.env, "num_envs": args.num_envs, "device": args.device, "seed": args.seed,
                   "max_minutes": args.max_minutes, "max_iterations": args.max_iterations, "log_dir": args.log_dir,
                   "symmetry": args.symmetry, "updates_per_iteration": args.updates_per_iteration,
-                  "log_every": args.log_every, "checkpoint_minutes": args.checkpoint_minutes},
+                  "log_every": args.log_every, "checkpoint_minutes": args.checkpoint_minutes,
+                  "eval_every": args.eval_every},
         "sac": {"batch_size": args.batch_size, "compile": args.compile, "bf16": args.bf16},
         "replay": {"capacity": args.capacity},
         "relabel": {"mode": args.relabel},

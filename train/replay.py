@@ -118,6 +118,13 @@ class ReplayBuffer:
         self.head = (r + 1) % self.rows
         self.added += 1
 
+    def end_episodes(self):
+        """Cut every world's running episode after its last stored step (before an ``env.reset()``
+        outside the stored stream, e.g. evaluation): the next stored step starts a new episode."""
+        begun = self._t > 0
+        self._t = torch.zeros_like(self._t)
+        self._episodes = self._episodes + begun.long()
+
     def sample_indices(self, batch_size: int, generator: torch.Generator | None = None):
         """(row, world) of ``batch_size`` valid transitions, uniform over the filled rows."""
         if self.added == 0:

@@ -53,6 +53,9 @@ class TrainConfig:
     log_every: int = 50
     """Iterations between host reads: progress line, TensorBoard scalars."""
     checkpoint_minutes: float = 10.0
+    eval_every: int = 0
+    """Iterations between evaluations (0: none): one deterministic episode per world, success by
+    object count x handover count (``Runner.evaluate``), logged and on the progress line."""
     torch_threads: int = 1
     """CPU threads for torch ops (1: no spin-waiting on a shared CPU; 0: torch's default)."""
     cuda_graph: bool = False
@@ -65,7 +68,7 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("max_minutes", "max_iterations", "updates_per_iteration", "warmup_steps", "checkpoint_minutes",
-                     "torch_threads"):
+                     "torch_threads", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.cuda_graph:
@@ -94,6 +97,8 @@ class Runner:
         self.iteration = self.env_steps = 0
         self.train_seconds = 0.0
         self.first_losses: dict[str, float] | None = None
+        self.eval_table: torch.Tensor | None = None
+        """The last :meth:`evaluate` table, logged (then cleared) by :meth:`log`."""
         self._stop = False
         self._writer = None
 
@@ -138,6 +143,12 @@ class Runner:
                         if self.first_losses is None:
                             self.first_losses = {k: float(v) for k, v in losses.items()}
                 self.iteration += 1
+                if cfg.eval_every > 0 and self.iteration % cfg.eval_every == 0:
+                    eval_start = time.perf_counter()
+                    self.eval_table = self.evaluate()
+                    obs = self.env.reset()
+                    start += time.perf_counter() - eval_start  # evaluation is not training time
+                    last_log += time.perf_counter() - eval_start
                 now = time.perf_counter()
                 self.train_seconds = base_seconds + now - start
                 if self.iteration % cfg.log_every == 0 or self._limit_reached(self.train_seconds):
@@ -154,6 +165,36 @@ class Runner:
             if self._writer is not None:
                 self._writer.close()
         return scalars
+
+    @torch.no_grad()
+    def evaluate(self) -> torch.Tensor:
+        """One episode per world with the deterministic policy, on the training env.
+
+        Restarts every world (``env.reset()``); the replay ends its running episodes there, so no
+        "future" step crosses the cut, and nothing of the evaluation is stored. The env's
+        ``episode_stats`` and ``curriculum_stats`` are restored afterwards, so the training
+        statistics and the curricula see training episodes only. Returns the (K+1, K+1, 2) table
+        [objects, handovers] = (successes, episodes), each world's first episode counted once.
+        """
+        env, k = self.env, self.env.max_objects
+        saved = [as_tensor(t).clone() for t in (env.episode_stats, env.curriculum_stats)]
+        self.replay.end_episodes()
+        obs = env.reset()
+        info = env.info
+        table = torch.zeros(k + 1, k + 1, 2, device=self.device)
+        finished = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
+        for _ in range(int(env.max_episode_length)):
+            # The running episode's counts (the step's auto-reset overwrites them for finished worlds).
+            n = as_tensor(info["num_objects"]).long().clamp(0, k).clone()
+            h = as_tensor(info["num_handovers"]).long().clamp(0, k).clone()
+            obs, _, terminated, truncated, info = env.step(self.agent.act(obs.tokens, obs.object_mask, deterministic=True))
+            new = (terminated | truncated) & ~finished
+            values = torch.stack((as_tensor(info["success"]).float(), torch.ones_like(terminated, dtype=torch.float32)), -1)
+            table.index_put_((n, h), values * new.unsqueeze(-1), accumulate=True)
+            finished |= new
+        for t, s in zip((env.episode_stats, env.curriculum_stats), saved):
+            as_tensor(t).copy_(s)
+        return table.cpu()
 
     def _on_signal(self, signum, frame):
         self._stop = True  # finish the iteration, then checkpoint and exit
@@ -183,6 +224,13 @@ class Runner:
         for key, value in self.env.curriculum_values.items():
             scalars[f"curriculum/{key}"] = value
         scalars.update({"perf/env_steps_per_s": steps_per_s, "perf/updates_per_s": updates_per_s})
+        evaluated = ""
+        if self.eval_table is not None:
+            table, self.eval_table = self.eval_table, None
+            scalars["eval/success"] = float(table[..., 0].sum() / table[..., 1].sum().clamp(min=1))
+            for n, h in (table[..., 1] > 0).nonzero().tolist():
+                scalars[f"eval/n{n}_h{h}"] = float(table[n, h, 0] / table[n, h, 1])
+            evaluated = f" | eval {scalars['eval/success']:.3f}"
         for key, value in scalars.items():
             self._writer.add_scalar(key, value, self.env_steps)
         self._writer.add_scalar("time/train_seconds", self.train_seconds, self.env_steps)
@@ -192,7 +240,7 @@ class Runner:
             left = max(60 * self.train.max_minutes - self.train_seconds, 0)
             eta = f" | ETA {int(left // 60)}:{int(left % 60):02d}"
         print(f"it {self.iteration} | steps {self.env_steps:,} | {steps_per_s:,.0f} steps/s | {updates_per_s:.1f} upd/s"
-              f" | success {scalars['success/all']:.3f} ({int(done)} ep) | gap {cur['table_gap']:.2f}"
+              f" | success {scalars['success/all']:.3f} ({int(done)} ep){evaluated} | gap {cur['table_gap']:.2f}"
               f" opp {cur['opposite_goal_prob']:.2f} obj {cur['object_count']:.2f}"
               f" | q {scalars.get('q/mean', float('nan')):.2f} alpha {scalars.get('alpha', float('nan')):.4f}{eta}",
               flush=True)
