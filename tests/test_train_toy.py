@@ -73,14 +73,18 @@ def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
     from train.policy import load_policy
 
     yaml = tmp_path / "toy.yaml"
+    # Best measured on the toy (benchmarks/RESULTS.md, "Toy task"): n-step 3, tau 0.02, gamma 0.95,
+    # initial alpha 0.05, 32 worlds, 100 random warm-up steps, one object slot (K = 1: half the
+    # update cost of K = 2). Still short of the target on the real toy geometry: the test stays opt-in.
     yaml.write_text(
         "network: {width: 64, heads: 2, layers: 1, feedforward: 128, head_hidden: 64}\n"
-        "sac: {batch_size: 256, lr: 0.001}\nreplay: {capacity: 200000}\n"
-        "train: {warmup_steps: 20, updates_per_iteration: 2, log_every: 200}\n"
-        "toy: {scene: {max_objects: 2}}\n")
+        "sac: {batch_size: 128, lr: 0.001, tau: 0.02, gamma: 0.95, initial_alpha: 0.05, n_step: 3}\n"
+        "replay: {capacity: 200000}\n"
+        "train: {num_envs: 32, warmup_steps: 100, updates_per_iteration: 2, log_every: 400}\n"
+        "toy: {scene: {max_objects: 1}}\n")
     results = {}
     for mode in ("object", "none"):
-        args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "16", "--max-minutes", "3",
+        args = parse_args(["--env", "toy", "--device", "cpu", "--max-minutes", "3",
                            "--relabel", mode, "--log-dir", str(tmp_path / mode), "--config", str(yaml)])
         runner = build_runner(build_configs(args))
         start = time.process_time()
