@@ -32,6 +32,8 @@ def block_extent(scene: SceneConfig) -> tuple[float, float, float]:
 
 START_POSE_TOLERANCE = (1e-3, 1e-2)
 """A start-pose candidate is kept when its IK solution is this close to its target (m, rad)."""
+START_POSE_IK_ITERATIONS = 200
+"""DLS steps per candidate (start-up only; no per-step joint-speed cap)."""
 
 
 def start_tcp_targets(config: EnvConfig) -> np.ndarray:
@@ -65,7 +67,7 @@ def start_poses(config: EnvConfig, *, dh: wp.array, tcp_in_link7: wp.transform, 
         base, wp.array(targets, dtype=wp.vec3, device=device), wp.transform_get_rotation(base) * down_rotation_in_base(),
         wp.array(READY_Q[:ARM_JOINTS], dtype=wp.float32, device=device), dh, tcp_in_link7,
         wp.array(JOINT_LOWER, dtype=wp.float32, device=device), wp.array(JOINT_UPPER, dtype=wp.float32, device=device),
-        0.05, 200,
+        config.ik.damping, START_POSE_IK_ITERATIONS,
     ], outputs=[poses, errors])
     err = errors.numpy()
     ok = (err[:, 0] < START_POSE_TOLERANCE[0]) & (err[:, 1] < START_POSE_TOLERANCE[1])
@@ -104,7 +106,7 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     p.rest_height = resting_height(scene.object_size)
     p.object_extent = wp.vec3(*block_extent(scene))
     p.park_position = park_position
-    p.ready_q = wp.array(READY_Q, dtype=wp.float32, device=device)
+    p.finger_open = READY_Q[ARM_JOINTS]
     p.start_poses = wp.array(start_poses(config, dh=dh, tcp_in_link7=tcp_in_link7, device=device), dtype=wp.float32, device=device)
     p.dh = dh
     p.tcp_in_link7 = tcp_in_link7

@@ -111,6 +111,21 @@ def dls_step(
     return wp.transpose(J) * y
 
 
+@wp.func
+def dls_solve(
+    base: wp.transform, q0: vec7, dh: wp.array[wp.vec3], tcp_in_link7: wp.transform, target_pos: wp.vec3,
+    target_rot: wp.quat, joint_lower: wp.array[wp.float32], joint_upper: wp.array[wp.float32], damping: float,
+    iterations: int,
+) -> vec7:
+    """``iterations`` DLS steps from ``q0`` towards the TCP target, each clipped to the joint limits."""
+    q = q0
+    for _it in range(iterations):
+        dq = dls_step(base, q, dh, tcp_in_link7, target_pos, target_rot, damping)
+        for i in range(7):
+            q[i] = wp.clamp(q[i] + dq[i], joint_lower[i], joint_upper[i])
+    return q
+
+
 @wp.kernel
 def solve_tcp_ik(
     joint_q: wp.array[wp.float32],  # model coordinates
@@ -140,11 +155,8 @@ def solve_tcp_ik(
     q0 = vec7()
     for i in range(7):
         q0[i] = joint_q[start + i]
-    q = q0
-    for _it in range(iterations):
-        dq = dls_step(base, q, dh, tcp_in_link7, tcp_target_pos[w, arm], tcp_target_rot[w, arm], damping)
-        for i in range(7):
-            q[i] = wp.clamp(q[i] + dq[i], joint_lower[i], joint_upper[i])
+    q = dls_solve(base, q0, dh, tcp_in_link7, tcp_target_pos[w, arm], tcp_target_rot[w, arm], joint_lower,
+                  joint_upper, damping, iterations)
     # Scale the whole step so the fastest joint moves at its limit: clipping joints one by one
     # would bend the TCP path (the hand sagged 6-14 cm on fast moves away from the base).
     ratio = float(1.0)
@@ -192,13 +204,11 @@ def solve_start_poses_kernel(
 ):
     """One thread per candidate: DLS from the ready pose to a TCP target, no step cap (start-up only)."""
     s = wp.tid()
-    q = vec7()
+    q0 = vec7()
     for i in range(7):
-        q[i] = start_q[i]
-    for _it in range(iterations):
-        dq = dls_step(base, q, dh, tcp_in_link7, tcp_target_pos[s], tcp_target_rot, damping)
-        for i in range(7):
-            q[i] = wp.clamp(q[i] + dq[i], joint_lower[i], joint_upper[i])
+        q0[i] = start_q[i]
+    q = dls_solve(base, q0, dh, tcp_in_link7, tcp_target_pos[s], tcp_target_rot, joint_lower, joint_upper, damping,
+                  iterations)
     tcp = panda_tcp(base, q, dh, tcp_in_link7)
     errors[s, 0] = wp.length(wp.transform_get_translation(tcp) - tcp_target_pos[s])
     errors[s, 1] = wp.length(orientation_error(tcp_target_rot, wp.transform_get_rotation(tcp)))

@@ -124,7 +124,7 @@ class EpisodeSampling:
     rest_height: float  # resting block centre above the table top [m]
     object_extent: wp.vec3  # block extent in its body frame (long side along x) [m]
     park_position: wp.array[wp.vec3]  # (K,)
-    ready_q: wp.array[wp.float32]  # (ARM_COORDS - 1,) READY_Q: 7 arm angles, finger coordinate
+    finger_open: float  # finger coordinate of an empty hand at the start (READY_Q's) [m]
     start_poses: wp.array2d[wp.float32]  # (S, 7) arm angles an episode starts from, one row drawn per arm
     dh: wp.array[wp.vec3]  # (7,) modified DH rows
     tcp_in_link7: wp.transform
@@ -321,8 +321,8 @@ def sample_episodes_kernel(
             joint_q[q + i] = p.start_poses[start_pose[arm], i]
             joint_target_q[q + i] = p.start_poses[start_pose[arm], i]
         held = in_hand and object_table[w, 0] == arm
-        finger = wp.where(held, 0.5 * p.object_extent[1], p.ready_q[FINGER_Q])
-        target = wp.where(held, 0.0, p.ready_q[FINGER_Q])
+        finger = wp.where(held, 0.5 * p.object_extent[1], p.finger_open)
+        target = wp.where(held, 0.0, p.finger_open)
         for i in range(FINGER_JOINTS):
             joint_q[q + FINGER_Q + i] = finger
             joint_target_q[q + FINGER_Q + i] = target
