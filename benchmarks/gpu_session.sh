@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sac]
+# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|sac]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -38,6 +38,13 @@ if [ "$mode" = "experts" ]; then
   wait
   run mixed8 --task mixed --objects 8
   for n in local1 handover1 mixed2 mixed4 mixed8; do echo "== demo $n"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
+fi
+if [ "$mode" = "sacspeed" ]; then
+  # Issue 11 item 7: learner updates/s at batch 4096 per speed option (toy-filled replay, 8 tokens).
+  for sym in both none; do
+    timeout 280 python -m benchmarks.sac_speed --device cuda --symmetry $sym --variants ${SAC_VARIANTS:-eager bf16 fused compile} \
+      --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -8
+  done
 fi
 if [ "$mode" = "sac" ]; then
   # Issue 11: training at 4096 envs; the progress line carries env steps/s, updates/s, success, curricula.
