@@ -46,6 +46,32 @@ def test_toy_env_keeps_the_env_contract():
     assert stats[..., 1].sum() >= 64 and stats[2, :, 1].sum() == stats[..., 1].sum()
 
 
+def test_toy_starts_a_block_in_hand_at_the_configured_rate_and_carries_it():
+    """As the env: block 0 starts closed in the hand over its table with start_in_hand_prob; a held
+    block rises with its hand, the others stay on the table."""
+    from bimanual_newton.config import TaskConfig
+
+    n, p = 2000, 0.5
+    env = ToyEnv(n, "cpu", ToyConfig(task=TaskConfig(steps_per_object=50, start_in_hand_prob=p), seed=2))
+    obs = env.reset()
+    tcp, width = obs.robot[..., spaces.TCP_POS].clone(), obs.robot[..., spaces.FINGER_WIDTH].clone()
+    block = obs.achieved_goal[:, 0].clone()  # the env writes its observation in place
+    arm = (block[:, 0] > 0).long()  # arm 0 works the table at negative x
+    rows = torch.arange(n)
+    in_hand = (block - tcp[rows, arm]).norm(dim=-1) < 1e-6
+    rate = in_hand.float().mean().item()
+    assert abs(rate - p) < 4 * (p * (1 - p) / n) ** 0.5, rate
+    assert torch.allclose(width[rows, arm][in_hand], torch.tensor(0.04))  # closed on a block
+    assert (width[in_hand.logical_not()] == 0.08).all()  # every other hand starts open
+    up = torch.tensor([0.0, 0.0, 1.0, -1.0]).repeat(2)  # both hands up, fingers closed
+    obs, *_ = env.step(up.expand(n, 8).clone())
+    rise = obs.achieved_goal[:, 0, 2] - block[:, 2]
+    hand_rise = obs.robot[rows, arm][:, spaces.TCP_POS][:, 2] - tcp[rows, arm, 2]
+    assert (hand_rise > 0.05).all()  # up to the workspace's ceiling
+    assert torch.allclose(rise[in_hand], hand_rise[in_hand], atol=1e-6)
+    assert (rise[~in_hand] == 0).all()
+
+
 def toy_success(policy, config: ToyConfig, worlds: int = 256) -> float:
     """Deterministic success rate over one episode per world on a fresh toy env."""
     env = ToyEnv(worlds, "cpu", config)

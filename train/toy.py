@@ -223,14 +223,22 @@ class ToyEnv:
         hand_noise = cfg.hand_noise * (2 * torch.rand(n, 2, 2, generator=g, device=dev) - 1)
         hand = torch.stack([torch.stack((self._table_centre(a) + hand_noise[:, a, 0], hand_noise[:, a, 1],
                                          torch.full_like(self.gap, 0.22)), -1) for a in range(2)], 1)
+        # As the env (TaskConfig.start_in_hand_prob): block 0 may start closed in its table's hand.
+        in_hand = torch.rand(n, generator=g, device=dev) < cfg.task.start_in_hand_prob
+        first_arm = start_table[:, 0]
+        block[:, 0] = torch.where(in_hand.unsqueeze(-1), hand[torch.arange(n, device=dev), first_arm], block[:, 0])
+        holder = torch.full_like(self.holder, -1)
+        holder[:, 0] = torch.where(in_hand, first_arm, -1)
+        closed = torch.nn.functional.one_hot(first_arm, 2).bool() & in_hand.unsqueeze(-1)
         d, d3 = done.unsqueeze(-1), done.view(n, 1, 1)
         self.mask = torch.where(d, active.float(), self.mask)
         self.block = torch.where(d3, block * active.unsqueeze(-1), self.block)
         self.goal = torch.where(d3, goal * active.unsqueeze(-1), self.goal)
         self.hand = torch.where(d3, hand, self.hand)
         self.hand_vel = torch.where(d3, torch.zeros_like(self.hand_vel), self.hand_vel)
-        self.closed = torch.where(d, torch.zeros_like(self.closed), self.closed)
-        self.holder = torch.where(d, torch.full_like(self.holder, -1), self.holder)
+        self.closed = torch.where(d, closed, self.closed)
+        self.holder = torch.where(d, holder, self.holder)
+        self.grip_offset = torch.where(d3, torch.zeros_like(self.grip_offset), self.grip_offset)
         handovers = ((goal_table != start_table) & active).sum(-1).to(torch.int32)
         self.num_handovers.copy_(torch.where(done, handovers, self.num_handovers))
         zero = torch.zeros_like(self.episode_step)
