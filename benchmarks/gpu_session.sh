@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|sac]
+# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|sac]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -44,6 +44,14 @@ if [ "$mode" = "sacspeed" ]; then
   for sym in both none; do
     timeout 280 python -m benchmarks.sac_speed --device cuda --symmetry $sym --variants ${SAC_VARIANTS:-eager bf16 fused compile} \
       --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -8
+  done
+fi
+if [ "$mode" = "toy" ]; then
+  # Issue 11: the learner at scale on the toy task (1 block, gap 0.30, opposite 0.8), TOY_MINUTES each mode.
+  for relabel in ${TOY_RELABEL:-object none}; do
+    timeout 300 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes "${TOY_MINUTES:-2}" \
+      --relabel $relabel --eval-every 100 --log-every 100 --log-dir /tmp/toy_$relabel ${TOY_ARGS:-} 2>&1 \
+      | grep -v "^Module" | tee "$OUT/toy_$relabel.log" | tail -15
   done
 fi
 if [ "$mode" = "sac" ]; then
