@@ -68,6 +68,8 @@ class BimanualEnv:
         self.episode_stats = wp.zeros((k + 1, k + 1, 2), dtype=wp.float32, device=dev)
         """Success/episode counts per (objects, handovers) since :meth:`clear_episode_stats`."""
         self._curriculum_rules = curriculum_rules(cfg.curriculum)
+        self.advance_curriculum_in_step = True
+        """False: the step only counts episodes; :meth:`advance_curriculum` moves the curricula."""
         self._sampling = episode_sampling(cfg, park_position=self.sim.park_position, dh=self.ik.dh,
                                           tcp_in_link7=self.ik.tcp_in_link7, device=dev)
         self._no_worlds = wp.zeros(n, dtype=wp.int32, device=dev)
@@ -147,6 +149,18 @@ class BimanualEnv:
     def clear_episode_stats(self):
         self.episode_stats.zero_()
 
+    def advance_curriculum(self, stats: wp.array | torch.Tensor):
+        """Apply the curriculum rules to ``stats`` (e.g. summed over training processes) instead of
+        the env's own window; zeroes ``stats`` when a value advances, as the in-step rule does.
+
+        Set ``advance_curriculum_in_step = False`` before the first :meth:`step` (the CUDA graph
+        freezes it) so that only these calls move the curricula."""
+        if isinstance(stats, torch.Tensor):
+            stats = wp.from_torch(stats)
+        with self._scoped_stream():
+            advance_curricula(self.config.curriculum, rules=self._curriculum_rules, stats=stats,
+                              curriculum=self.curriculum)
+
     # --- one control step -----------------------------------------------------------
     def _scoped_stream(self):
         return _EnvStream(self._torch_stream, self._stream) if self._stream is not None else contextlib.nullcontext()
@@ -213,8 +227,9 @@ class BimanualEnv:
         for stats in (self.curriculum_stats, self.episode_stats):
             accumulate_episode_stats(count_mask=out.count_finished, success=out.success,
                                      num_objects=ep.num_objects, num_handovers=ep.num_handovers, stats=stats)
-        advance_curricula(self.config.curriculum, rules=self._curriculum_rules, stats=self.curriculum_stats,
-                          curriculum=self.curriculum)
+        if self.advance_curriculum_in_step:
+            advance_curricula(self.config.curriculum, rules=self._curriculum_rules, stats=self.curriculum_stats,
+                              curriculum=self.curriculum)
 
     def _reset_worlds(self, mask: wp.array):
         """Restart the masked worlds: new episode, layout, TCP targets, counters, observations."""

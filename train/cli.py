@@ -15,6 +15,7 @@ import torch
 
 from bimanual_newton.config import EnvConfig, _from_dict  # the project's one config loader
 
+from .distributed import Distributed, init_distributed, shutdown_distributed
 from .networks import NetworkConfig
 from .relabel import RELABEL_MODES, RelabelConfig
 from .replay import ReplayBuffer, ReplayConfig
@@ -99,31 +100,47 @@ def make_training_env(configs: dict, device: str):
     return make_env(train.num_envs, device, configs["env"])
 
 
-def build_runner(configs: dict) -> Runner:
-    """Env, agent, replay and runner from configs; seeds torch first, so one seed is one run."""
+def build_runner(configs: dict, distributed: Distributed | None = None) -> Runner:
+    """Env, agent, replay and runner from configs; seeds torch first, so one seed is one run.
+
+    Under ``torchrun`` (``distributed``) every rank builds the same networks (same seed) and its
+    own env, whose episodes are seeded ``seed + rank``."""
     train = configs["train"]
+    d = distributed or Distributed()
     torch.manual_seed(train.seed)
     if train.torch_threads > 0:
         torch.set_num_threads(train.torch_threads)
     device = train.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if d.active:
+        configs = {**configs, "env": dataclasses.replace(configs["env"], seed=configs["env"].seed + d.rank)}
     env = make_training_env(configs, device)
     device = env.torch_device
     network = configs["network"]
     agent = SAC(configs["sac"], network, train.symmetry, device,
                 env.config.task.success_distance if network.phasic else None)
     replay = ReplayBuffer(configs["replay"], env.num_envs, env.max_objects, device)
-    return Runner(env, agent, replay, train, configs["relabel"], configs)
+    return Runner(env, agent, replay, train, configs["relabel"], configs, d)
 
 
 def main(argv=None):
     args = parse_args(argv)
     configs = build_configs(args)
-    runner = build_runner(configs)
-    if args.resume:
-        runner.load(args.resume)
-        print(f"resumed {args.resume} at iteration {runner.iteration}, {runner.env_steps:,} env steps", flush=True)
-    runner.run()
-    print(f"checkpoint {runner.save()} at iteration {runner.iteration}", flush=True)
+    distributed, device = init_distributed(configs["train"].device)
+    if device is not None:
+        configs["train"] = dataclasses.replace(configs["train"], device=device)
+    try:
+        runner = build_runner(configs, distributed)
+        if args.resume:
+            runner.load(args.resume)
+            if distributed.is_main:
+                print(f"resumed {args.resume} at iteration {runner.iteration}, {runner.env_steps:,} env steps", flush=True)
+        runner.run()
+        path = runner.save()
+        if distributed.is_main:
+            print(f"checkpoint {path} at iteration {runner.iteration}"
+                  f"{f' ({distributed.world_size} ranks)' if distributed.active else ''}", flush=True)
+    finally:
+        shutdown_distributed()
     return runner
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .distributed import Distributed
 from .relabel import RelabelConfig, n_step, relabel
 from .replay import ReplayBuffer
 from .sac import SAC
@@ -88,12 +89,21 @@ class Runner:
     """Owns the loop; ``run()`` trains until a limit, SIGINT or SIGTERM, then checkpoints."""
 
     def __init__(self, env, agent: SAC, replay: ReplayBuffer, train: TrainConfig, relabel_config: RelabelConfig,
-                 configs: dict | None = None):
+                 configs: dict | None = None, distributed: Distributed | None = None):
         self.env, self.agent, self.replay, self.train, self.relabel_config = env, agent, replay, train, relabel_config
         self.configs = configs or {}
         self.task, self.scene = env.config.task, env.config.scene
         self.device = agent.device
-        self.generator = torch.Generator(device=self.device).manual_seed(train.seed + 1)
+        self.distributed = d = distributed or Distributed()
+        agent.distributed = d
+        self.generator = torch.Generator(device=self.device).manual_seed(train.seed + 1 + d.rank)
+        self.curriculum_stats = as_tensor(env.curriculum_stats)
+        """The statistics the curricula advance on: the env's own window, or under several ranks
+        their sum (``sync_curriculum``), while the env only counts episodes."""
+        if d.active:
+            env.advance_curriculum_in_step = False
+            self._counted = self.curriculum_stats.clone()  # the env's counts at the last sync
+            self.curriculum_stats = torch.zeros_like(self._counted)
         self.iteration = self.env_steps = 0
         self.train_seconds = 0.0
         self.first_losses: dict[str, float] | None = None
@@ -115,8 +125,19 @@ class Runner:
         next_tokens = torch.where(done, info["final_observation"].tokens, obs.tokens)
         self.replay.add(tokens, mask, action, reward, next_tokens, terminated, truncated, info["end_reason"],
                         info["table_gap"])
-        self.env_steps += tokens.shape[0]
+        self.env_steps += tokens.shape[0] * self.distributed.world_size
+        if self.distributed.active:
+            self.sync_curriculum()
         return obs
+
+    def sync_curriculum(self):
+        """Add every rank's episodes since the last sync to the shared statistics, then advance the
+        curricula on them: the same sums and the same rule on every rank, so they advance together."""
+        local = as_tensor(self.env.curriculum_stats)
+        new = local - self._counted
+        self._counted.copy_(local)
+        self.curriculum_stats += self.distributed.sum_(new)
+        self.env.advance_curriculum(self.curriculum_stats)
 
     def update(self) -> dict[str, torch.Tensor]:
         batch = self.replay.sample(self.agent.config.batch_size, self.generator)
@@ -127,14 +148,17 @@ class Runner:
     def run(self) -> dict:
         """Train; returns the last logged scalars."""
         cfg = self.train
-        os.makedirs(cfg.log_dir, exist_ok=True)
+        if self.distributed.is_main:
+            os.makedirs(cfg.log_dir, exist_ok=True)
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         obs = self.env.reset()
+        d = self.distributed
+        d.broadcast_(self._shared_tensors())  # one starting point on every rank (a resume included)
         start = last_log = last_ckpt = time.perf_counter()
         base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
         losses, scalars = {}, {}
         try:
-            while not self._stop and not self._limit_reached(base_seconds + time.perf_counter() - start):
+            while not self._should_stop(base_seconds + time.perf_counter() - start):
                 for _ in range(cfg.steps_per_iteration):
                     obs = self.collect(obs)
                 if self.replay.added >= cfg.warmup_steps:
@@ -151,11 +175,11 @@ class Runner:
                     last_log += time.perf_counter() - eval_start
                 now = time.perf_counter()
                 self.train_seconds = base_seconds + now - start
-                if self.iteration % cfg.log_every == 0 or self._limit_reached(self.train_seconds):
+                if self.iteration % cfg.log_every == 0 or (not d.active and self._limit_reached(self.train_seconds)):
                     dt = max(now - last_log, 1e-9)
                     scalars = self.log(losses, (self.env_steps - log_steps) / dt, (self.agent.updates - log_updates) / dt)
                     last_log, log_steps, log_updates = now, self.env_steps, self.agent.updates
-                if cfg.checkpoint_minutes > 0 and now - last_ckpt > 60 * cfg.checkpoint_minutes:
+                if cfg.checkpoint_minutes > 0 and now - last_ckpt > 60 * cfg.checkpoint_minutes and d.is_main:
                     self.save()
                     last_ckpt = now
         finally:
@@ -194,10 +218,25 @@ class Runner:
             finished |= new
         for t, s in zip((env.episode_stats, env.curriculum_stats), saved):
             as_tensor(t).copy_(s)
-        return table.cpu()
+        return self.distributed.sum_(table).cpu()
 
     def _on_signal(self, signum, frame):
         self._stop = True  # finish the iteration, then checkpoint and exit
+
+    def _should_stop(self, seconds: float) -> bool:
+        """Alone: every iteration. Under several ranks all must stop at the same iteration: the
+        iteration limit is exact, rank 0's signal and time limit are agreed at logging points."""
+        d, cfg = self.distributed, self.train
+        if not d.active:
+            return self._stop or self._limit_reached(seconds)
+        if cfg.max_iterations > 0 and self.iteration >= cfg.max_iterations:
+            return True
+        at_log_point = self.iteration > 0 and self.iteration % cfg.log_every == 0
+        return at_log_point and d.agree(self._stop or self._limit_reached(seconds), self.device)
+
+    def _shared_tensors(self) -> list[torch.Tensor]:
+        a = self.agent
+        return [*a.policy.parameters(), *a.critic.parameters(), *a.target_critic.parameters(), a.log_alpha.data]
 
     def _limit_reached(self, seconds: float) -> bool:
         cfg = self.train
@@ -206,14 +245,13 @@ class Runner:
 
     # --- logging --------------------------------------------------------------------
     def success_table(self) -> torch.Tensor:
-        """(K+1, K+1, 2) [objects, handovers] = (successes, episodes) since the last log."""
-        return as_tensor(self.env.episode_stats).detach().cpu().clone()
+        """(K+1, K+1, 2) [objects, handovers] = (successes, episodes) since the last log, all ranks."""
+        return self.distributed.sum_(as_tensor(self.env.episode_stats).detach().clone()).cpu()
 
     def log(self, losses: dict, steps_per_s: float, updates_per_s: float) -> dict:
+        """Scalars of the last ``log_every`` iterations; rank 0 prints and writes them (every rank calls)."""
         from torch.utils.tensorboard import SummaryWriter
 
-        if self._writer is None:
-            self._writer = SummaryWriter(self.train.log_dir)
         stats = self.success_table()
         self.env.clear_episode_stats()
         scalars = {k: float(v) for k, v in losses.items()}
@@ -231,6 +269,10 @@ class Runner:
             for n, h in (table[..., 1] > 0).nonzero().tolist():
                 scalars[f"eval/n{n}_h{h}"] = float(table[n, h, 0] / table[n, h, 1])
             evaluated = f" | eval {scalars['eval/success']:.3f}"
+        if not self.distributed.is_main:
+            return scalars
+        if self._writer is None:
+            self._writer = SummaryWriter(self.train.log_dir)
         for key, value in scalars.items():
             self._writer.add_scalar(key, value, self.env_steps)
         self._writer.add_scalar("time/train_seconds", self.train_seconds, self.env_steps)
@@ -253,14 +295,17 @@ class Runner:
             "agent": self.agent.state_dict(),
             "counters": {"iteration": self.iteration, "env_steps": self.env_steps, "train_seconds": self.train_seconds},
             "curriculum": as_tensor(self.env.curriculum).detach().cpu().clone(),
-            "curriculum_stats": as_tensor(self.env.curriculum_stats).detach().cpu().clone(),
+            "curriculum_stats": self.curriculum_stats.detach().cpu().clone(),
             "rng": {"torch": torch.get_rng_state(), "cuda": cuda, "generator": self.generator.get_state()},
             "configs": {k: dataclasses.asdict(v) for k, v in self.configs.items()},
             "replay": "not saved: refilled after a resume",
         }
 
     def save(self, path: str | None = None) -> str:
+        """Write the checkpoint atomically (rank 0 only; the others return the path)."""
         path = path or os.path.join(self.train.log_dir, CHECKPOINT_NAME)
+        if not self.distributed.is_main:
+            return path
         tmp = f"{path}.tmp"
         torch.save(self.state_dict(), tmp)
         os.replace(tmp, path)  # atomic: a crash mid-write never leaves a half checkpoint
@@ -273,7 +318,7 @@ class Runner:
         self.iteration, self.env_steps, self.train_seconds = c["iteration"], c["env_steps"], c["train_seconds"]
         with torch.no_grad():
             as_tensor(self.env.curriculum).copy_(state["curriculum"])
-            as_tensor(self.env.curriculum_stats).copy_(state["curriculum_stats"])
+            self.curriculum_stats.copy_(state["curriculum_stats"])
         torch.set_rng_state(state["rng"]["torch"])
         if state["rng"]["cuda"] is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from bimanual_newton import spaces
 
 from .networks import NetworkConfig
+from .distributed import Distributed
 from .replay import Batch
 from .symmetry import Critic, Policy, build_networks
 
@@ -134,6 +135,8 @@ class SAC:
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.lr, **fused)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.lr)
         self.updates = 0
+        self.distributed = Distributed()
+        """Set by the trainer under ``torchrun``: gradients are averaged over its ranks."""
         self._policy, self._critic, self._target = self.policy, self.critic, self.target_critic
         if config.compile:
             self._policy, self._critic, self._target = (torch.compile(m) for m in (self.policy, self.critic, self.target_critic))
@@ -148,8 +151,10 @@ class SAC:
             return self._policy(tokens, mask, deterministic)[0].float()
 
     def _step(self, optimizer, loss, params):
+        params = list(params)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        self.distributed.average_gradients(params)  # identical steps on every rank (no-op alone)
         if self.config.grad_clip > 0.0:
             torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
         optimizer.step()

@@ -135,6 +135,12 @@ class ToyEnv:
     def clear_episode_stats(self):
         self.episode_stats.zero_()
 
+    advance_curriculum_in_step = False
+    """The toy's task values are fixed (``ToyConfig``): it has no curriculum rule to run."""
+
+    def advance_curriculum(self, stats: torch.Tensor):
+        """As :meth:`BimanualEnv.advance_curriculum`; the toy's values stay fixed, ``stats`` as given."""
+
     # --- dynamics -------------------------------------------------------------------
     def _table_centre(self, arm: int) -> torch.Tensor:
         return self.config.scene.region_centre_x(arm, self.gap)

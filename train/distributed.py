@@ -1,0 +1,105 @@
+"""Data-parallel training over the GPUs of one host with torch.distributed (``torchrun``).
+
+Each process (rank) simulates its own worlds on its own device and keeps its own replay; after
+every backward pass the gradients are averaged over the ranks (one flat all-reduce per
+optimiser step), so the networks stay identical; success and curriculum statistics are summed
+over the ranks, so every rank's curricula advance together; only rank 0 writes logs and
+checkpoints. A checkpoint holds no rank-specific state beyond rank 0's RNG, so it resumes at
+any world size.
+
+    torchrun --nproc-per-node 2 -m train.sac --num-envs 4096     # 2 GPUs, 8192 worlds in all
+
+NCCL for CUDA devices, gloo for CPU (the tests). NVLink multicast stays off (``NCCL_NVLS_ENABLE=0``,
+``TORCH_SYMM_MEM_DISABLE_MULTICAST=1``) unless the caller set them.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+
+
+@dataclass(frozen=True)
+class Distributed:
+    """This process's place in the job; ``world_size == 1`` is a plain single-process run."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        """Rank 0: the one that prints, logs and checkpoints."""
+        return self.rank == 0
+
+    @property
+    def active(self) -> bool:
+        return self.world_size > 1
+
+    # --- collectives (no-ops in a single process) --------------------------------------
+    def average_gradients(self, params):
+        """Replace each parameter's gradient by its mean over the ranks (one flat all-reduce)."""
+        if not self.active:
+            return
+        grads = [p.grad for p in params if p.grad is not None]
+        if not grads:
+            return
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        dist.all_reduce(flat)
+        flat /= self.world_size
+        offset = 0
+        for g in grads:
+            g.copy_(flat[offset : offset + g.numel()].view_as(g))
+            offset += g.numel()
+
+    def sum_(self, tensor: torch.Tensor) -> torch.Tensor:
+        """All-reduce ``tensor`` in place (sum over ranks) and return it."""
+        if self.active:
+            dist.all_reduce(tensor)
+        return tensor
+
+    def broadcast_(self, tensors) -> None:
+        """Overwrite each tensor with rank 0's copy."""
+        if self.active:
+            for t in tensors:
+                dist.broadcast(t, src=0)
+
+    def agree(self, flag: bool, device) -> bool:
+        """Rank 0's ``flag`` on every rank (a host sync: call it at logging points only)."""
+        if not self.active:
+            return flag
+        t = torch.tensor([1.0 if flag else 0.0], device=device)
+        dist.broadcast(t, src=0)
+        return bool(t.item() > 0.5)
+
+
+def init_distributed(device: str | None) -> tuple[Distributed, str | None]:
+    """Join the ``torchrun`` job named by the environment (RANK, WORLD_SIZE, LOCAL_RANK), if any.
+
+    Returns the rank info and the device this rank uses: ``cuda:LOCAL_RANK`` for CUDA runs,
+    the given device otherwise.
+    """
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size <= 1:
+        return Distributed(), device
+    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = (device or ("cuda" if torch.cuda.is_available() else "cpu")).startswith("cuda")
+    if use_cuda:
+        os.environ.setdefault("NCCL_NVLS_ENABLE", "0")
+        os.environ.setdefault("TORCH_SYMM_MEM_DISABLE_MULTICAST", "1")
+        if torch.cuda.device_count() <= local_rank:
+            raise RuntimeError(f"LOCAL_RANK {local_rank} needs {local_rank + 1} CUDA devices, "
+                               f"{torch.cuda.device_count()} visible")
+        torch.cuda.set_device(local_rank)
+        device = f"cuda:{local_rank}"
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if use_cuda else "gloo", rank=rank, world_size=world_size)
+    return Distributed(rank, world_size, local_rank), device
+
+
+def shutdown_distributed():
+    if dist.is_initialized():
+        dist.destroy_process_group()
