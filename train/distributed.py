@@ -64,8 +64,9 @@ class Distributed:
     def broadcast_(self, tensors) -> None:
         """Overwrite each tensor with rank 0's copy."""
         if self.active:
-            for t in tensors:
-                dist.broadcast(t, src=0)
+            with torch.no_grad():  # parameters are leaves that require grad
+                for t in tensors:
+                    dist.broadcast(t, src=0)
 
     def agree(self, flag: bool, device) -> bool:
         """Rank 0's ``flag`` on every rank (a host sync: call it at logging points only)."""
