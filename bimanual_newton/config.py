@@ -250,7 +250,7 @@ class EnvConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EnvConfig:
         """Build from nested plain data, e.g. ``{"task": {"success_distance": 0.04}, "seed": 3}``."""
-        return _from_dict(cls, data, "EnvConfig")
+        return config_from_dict(cls, data, "EnvConfig")
 
     @classmethod
     def from_yaml(cls, path: str) -> EnvConfig:
@@ -271,7 +271,12 @@ def moving_bases(config: EnvConfig | None = None) -> EnvConfig:
     return dataclasses.replace(config, scene=scene, action=action)
 
 
-def _from_dict(cls, data: dict[str, Any], where: str):
+def config_from_dict(cls, data: dict[str, Any], where: str | None = None):
+    """A config dataclass ``cls`` from nested plain data (YAML), rejecting unknown keys by name.
+
+    Nested dataclass fields are built recursively, lists become tuples where the default is one;
+    ``where`` names the config in error messages (default: the class name)."""
+    where = where or cls.__name__
     if not isinstance(data, dict):
         raise TypeError(f"{where} must be a mapping, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -282,7 +287,7 @@ def _from_dict(cls, data: dict[str, Any], where: str):
     for name, value in data.items():
         default = getattr(cls(), name) if name not in kwargs else None
         if dataclasses.is_dataclass(default):
-            kwargs[name] = _from_dict(type(default), value, f"{where}.{name}")
+            kwargs[name] = config_from_dict(type(default), value, f"{where}.{name}")
         elif isinstance(default, tuple):
             kwargs[name] = tuple(value)
         else:

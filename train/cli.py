@@ -13,7 +13,7 @@ import dataclasses
 
 import torch
 
-from bimanual_newton.config import EnvConfig, _from_dict  # the project's one config loader
+from bimanual_newton.config import EnvConfig, config_from_dict  # the project's one config loader
 
 from .distributed import Distributed, init_distributed, shutdown_distributed
 from .networks import NetworkConfig
@@ -78,14 +78,14 @@ def build_configs(args: argparse.Namespace) -> dict:
     for name, cls in SECTIONS.items():
         values = dict(data.get(name) or {})
         values.update({k: v for k, v in flags.get(name, {}).items() if v is not None})
-        configs[name] = _from_dict(cls, values, cls.__name__)
+        configs[name] = config_from_dict(cls, values, cls.__name__)
     seed = configs["train"].seed
     if configs["train"].env == "sim":
         configs["env"] = EnvConfig.from_dict({"seed": seed, **(data.get("env") or {})})
     else:
         from .toy import ToyConfig
 
-        configs["env"] = _from_dict(ToyConfig, {"seed": seed, **(data.get("toy") or {})}, "ToyConfig")
+        configs["env"] = config_from_dict(ToyConfig, {"seed": seed, **(data.get("toy") or {})}, "ToyConfig")
     return configs
 
 

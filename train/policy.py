@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import torch
 
-from bimanual_newton.config import _from_dict
+from bimanual_newton.config import config_from_dict
 from bimanual_newton.env import Observation
 
 from .networks import NetworkConfig
@@ -22,7 +22,7 @@ def load_policy(checkpoint: str, device: str | torch.device = "cpu") -> Callable
     """The checkpoint's actor as ``policy(obs) -> (N, 8)`` actions in [-1, 1]."""
     state = torch.load(checkpoint, map_location=device, weights_only=False)
     configs = state["configs"]
-    network = _from_dict(NetworkConfig, configs["network"], "NetworkConfig")
+    network = config_from_dict(NetworkConfig, configs["network"], "NetworkConfig")
     symmetry = configs["train"]["symmetry"]
     success_distance = configs["env"]["task"]["success_distance"] if network.phasic else None
     policy = Policy(network, symmetry in ("actor", "both"), success_distance).to(device)
