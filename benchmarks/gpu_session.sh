@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|sac]
+# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|core|sac]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -53,6 +53,17 @@ if [ "$mode" = "toy" ]; then
       --relabel $relabel --eval-every 100 --log-every 100 --log-dir /tmp/toy_$relabel ${TOY_ARGS:-} 2>&1 \
       | grep -v "^Module" | tee "$OUT/toy_$relabel.log" | tail -15
   done
+fi
+if [ "$mode" = "core" ]; then
+  # One call for the learner's must-shows when device time is short: update speed (eager / bf16),
+  # the toy at scale (object relabelling), then the real env's training run (rest of the call).
+  timeout 150 python -m benchmarks.sac_speed --device cuda --updates 100 --variants eager bf16 \
+    --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
+  timeout 170 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 2 --eval-every 100 \
+    --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -8
+  timeout ${SIM_TIMEOUT:-200} python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-2.5}" \
+    --log-dir /tmp/sac --log-every 20 ${SAC_ARGS:-} 2>&1 | grep -v "^Module" | tee "$OUT/sac.log" | tail -20
+  cp /tmp/sac/events.* /tmp/toy_object/events.* "$OUT/" 2>/dev/null
 fi
 if [ "$mode" = "sac" ]; then
   # Issue 11: training at 4096 envs; the progress line carries env steps/s, updates/s, success, curricula.
