@@ -55,14 +55,15 @@ if [ "$mode" = "toy" ]; then
   done
 fi
 if [ "$mode" = "core" ]; then
-  # One call for the learner's must-shows when device time is short: update speed (eager / bf16),
-  # the toy at scale (object relabelling), then the real env's training run (rest of the call).
-  timeout 150 python -m benchmarks.sac_speed --device cuda --updates 100 --variants eager bf16 \
-    --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
-  timeout 170 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 2 --eval-every 100 \
-    --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -8
-  timeout ${SIM_TIMEOUT:-200} python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-2.5}" \
+  # One call for the learner's must-shows when device time is short: the real env's training run
+  # first (its first steps compile the solver; a later `sac` call resumes it), then update speed
+  # (eager / bf16) and the toy at scale (object relabelling).
+  timeout ${SIM_TIMEOUT:-300} python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-3}" \
     --log-dir /tmp/sac --log-every 20 ${SAC_ARGS:-} 2>&1 | grep -v "^Module" | tee "$OUT/sac.log" | tail -20
+  timeout 120 python -m benchmarks.sac_speed --device cuda --updates 100 --variants eager bf16 \
+    --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
+  timeout 150 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 2 --eval-every 100 \
+    --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -8
   cp /tmp/sac/events.* /tmp/toy_object/events.* "$OUT/" 2>/dev/null
 fi
 if [ "$mode" = "sac" ]; then
