@@ -111,6 +111,8 @@ class Runner:
         """The last :meth:`evaluate` table, logged (then cleared) by :meth:`log`."""
         self._stop = False
         self._writer = None
+        self.phase_seconds: tuple[float, float] | None = None
+        """(env, learner) seconds of the last timed iteration (the one before each log)."""
 
     # --- loop -----------------------------------------------------------------------
     def collect(self, obs):
@@ -159,13 +161,19 @@ class Runner:
         losses, scalars = {}, {}
         try:
             while not self._should_stop(base_seconds + time.perf_counter() - start):
+                # The iteration before each log is timed phase by phase (two extra syncs per log).
+                timed = (self.iteration + 1) % cfg.log_every == 0
+                t0 = self._sync_time() if timed else 0.0
                 for _ in range(cfg.steps_per_iteration):
                     obs = self.collect(obs)
+                t1 = self._sync_time() if timed else 0.0
                 if self.replay.added >= cfg.warmup_steps:
                     for _ in range(cfg.updates_per_iteration):
                         losses = self.update()
                         if self.first_losses is None:
                             self.first_losses = {k: float(v) for k, v in losses.items()}
+                if timed:
+                    self.phase_seconds = (t1 - t0, self._sync_time() - t1)
                 self.iteration += 1
                 if cfg.eval_every > 0 and self.iteration % cfg.eval_every == 0:
                     eval_start = time.perf_counter()
@@ -220,6 +228,11 @@ class Runner:
             as_tensor(t).copy_(s)
         return self.distributed.sum_(table).cpu()
 
+    def _sync_time(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
     def _on_signal(self, signum, frame):
         self._stop = True  # finish the iteration, then checkpoint and exit
 
@@ -262,6 +275,11 @@ class Runner:
         for key, value in self.env.curriculum_values.items():
             scalars[f"curriculum/{key}"] = value
         scalars.update({"perf/env_steps_per_s": steps_per_s, "perf/updates_per_s": updates_per_s})
+        split = ""
+        if self.phase_seconds is not None:
+            env_s, learn_s = self.phase_seconds
+            scalars.update({"perf/env_ms_per_iteration": 1e3 * env_s, "perf/learner_ms_per_iteration": 1e3 * learn_s})
+            split = f" | env {1e3 * env_s:.1f} ms learner {1e3 * learn_s:.1f} ms"
         evaluated = ""
         if self.eval_table is not None:
             table, self.eval_table = self.eval_table, None
@@ -284,7 +302,7 @@ class Runner:
         print(f"it {self.iteration} | steps {self.env_steps:,} | {steps_per_s:,.0f} steps/s | {updates_per_s:.1f} upd/s"
               f" | success {scalars['success/all']:.3f} ({int(done)} ep){evaluated} | gap {cur['table_gap']:.2f}"
               f" opp {cur['opposite_goal_prob']:.2f} obj {cur['object_count']:.2f}"
-              f" | q {scalars.get('q/mean', float('nan')):.2f} alpha {scalars.get('alpha', float('nan')):.4f}{eta}",
+              f" | q {scalars.get('q/mean', float('nan')):.2f} alpha {scalars.get('alpha', float('nan')):.4f}{split}{eta}",
               flush=True)
         return scalars
 
