@@ -35,11 +35,15 @@ def apply_actions_kernel(
     workspace_hi: wp.vec3,
     layout: TableLayout,
     finger_travel: float,
+    tcp_target_prev: wp.array2d[wp.vec3],  # (N, 2) the filter's state: last step's TCP target
     # outputs
-    tcp_target: wp.array2d[wp.vec3],  # (N, 2) filtered, clipped TCP target (also its own filter state)
+    tcp_target: wp.array2d[wp.vec3],  # (N, 2) filtered, clipped TCP target (the env passes tcp_target_prev itself)
     joint_target_q: wp.array[wp.float32],  # finger targets written
 ):
-    """One thread per (world, arm): TCP target = TCP + a * step, low-pass filtered, clipped to the workspace."""
+    """One thread per (world, arm): TCP target = TCP + a * step, low-pass filtered, clipped to the workspace.
+
+    Each thread reads its ``tcp_target_prev`` entry before writing ``tcp_target``, so the env updates
+    the filter in place; a ``wp.Tape`` needs two arrays (``bimanual_newton.diff``)."""
     w, arm = wp.tid()
     a0 = arm * ACTION_STRIDE + ACTION_DELTA
     delta = wp.vec3(
@@ -48,7 +52,7 @@ def apply_actions_kernel(
         wp.clamp(actions[w, a0 + 2], -1.0, 1.0),
     )
     raw = wp.transform_get_translation(tcp_pose[w, arm]) + delta * max_step
-    filtered = filter_weight * raw + (1.0 - filter_weight) * tcp_target[w, arm]
+    filtered = filter_weight * raw + (1.0 - filter_weight) * tcp_target_prev[w, arm]
     lo = workspace_point(arm, table_gap[w], layout, workspace_lo)
     hi = workspace_point(arm, table_gap[w], layout, workspace_hi)
     tcp_target[w, arm] = wp.vec3(
@@ -80,12 +84,16 @@ def set_target_rotation_kernel(
 def apply_actions(
     *, actions: wp.array, tcp_pose: wp.array, table_gap: wp.array, arm_q_start: wp.array, max_step: float,
     filter_weight: float, workspace_lo: wp.vec3, workspace_hi: wp.vec3, layout: TableLayout,
-    finger_travel: float, tcp_target: wp.array, joint_target_q: wp.array,
+    finger_travel: float, tcp_target: wp.array, joint_target_q: wp.array, tcp_target_prev: wp.array | None = None,
 ):
-    """Turn the (N, 8) actions into filtered, clipped TCP targets and finger joint targets."""
+    """Turn the (N, 8) actions into filtered, clipped TCP targets and finger joint targets.
+
+    ``tcp_target_prev`` (default: ``tcp_target``, updated in place) is the filter's state; pass a
+    separate array to record the launch on a ``wp.Tape``."""
+    prev = tcp_target if tcp_target_prev is None else tcp_target_prev
     wp.launch(apply_actions_kernel, dim=tcp_target.shape, device=actions.device, inputs=[
         actions, tcp_pose, table_gap, arm_q_start, max_step, filter_weight, workspace_lo, workspace_hi,
-        layout, finger_travel,
+        layout, finger_travel, prev,
     ], outputs=[tcp_target, joint_target_q])
 
 

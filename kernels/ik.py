@@ -47,29 +47,37 @@ def orientation_error(target: wp.quat, current: wp.quat) -> wp.vec3:
 @wp.func
 def solve_spd6(A: mat66, b: vec6) -> vec6:
     """Solve A x = b for a symmetric positive definite 6x6 A (Cholesky, unrolled by Warp)."""
+    # Every loop has constant bounds (the inner ones masked), so Warp unrolls them all. A loop
+    # bounded by another loop's variable stays dynamic, and Warp's adjoint of a dynamic loop that
+    # updates a local (the running sums) is wrong; unrolled, a wp.Tape differentiates it exactly.
     L = mat66()
     for j in range(6):
         s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
+        for k in range(6):
+            if k < j:
+                s -= L[j, k] * L[j, k]
         L[j, j] = wp.sqrt(wp.max(s, 1.0e-12))
-        for i in range(j + 1, 6):
-            t = A[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / L[j, j]
+        for i in range(6):
+            if i > j:
+                t = A[i, j]
+                for k in range(6):
+                    if k < j:
+                        t -= L[i, k] * L[j, k]
+                L[i, j] = t / L[j, j]
     y = vec6()
     for i in range(6):
         t = b[i]
-        for k in range(i):
-            t -= L[i, k] * y[k]
+        for k in range(6):
+            if k < i:
+                t -= L[i, k] * y[k]
         y[i] = t / L[i, i]
     x = vec6()
     for ii in range(6):
         i = 5 - ii
         t = y[i]
-        for k in range(i + 1, 6):
-            t -= L[k, i] * x[k]
+        for k in range(6):
+            if k > i:
+                t -= L[k, i] * x[k]
         x[i] = t / L[i, i]
     return x
 
@@ -112,6 +120,16 @@ def dls_step(
 
 
 @wp.func
+def clamped_step(q: vec7, dq: vec7, joint_lower: wp.array[wp.float32], joint_upper: wp.array[wp.float32]) -> vec7:
+    """``q + dq`` clipped to the joint limits, as a new vector: Warp's adjoint of an in-place
+    update ``q[i] = f(q[i])`` loses the old ``q[i]`` (wrong gradients on a ``wp.Tape``)."""
+    out = vec7()
+    for i in range(7):
+        out[i] = wp.clamp(q[i] + dq[i], joint_lower[i], joint_upper[i])
+    return out
+
+
+@wp.func
 def dls_solve(
     base: wp.transform, q0: vec7, dh: wp.array[wp.vec3], tcp_in_link7: wp.transform, target_pos: wp.vec3,
     target_rot: wp.quat, joint_lower: wp.array[wp.float32], joint_upper: wp.array[wp.float32], damping: float,
@@ -121,9 +139,32 @@ def dls_solve(
     q = q0
     for _it in range(iterations):
         dq = dls_step(base, q, dh, tcp_in_link7, target_pos, target_rot, damping)
-        for i in range(7):
-            q[i] = wp.clamp(q[i] + dq[i], joint_lower[i], joint_upper[i])
+        q = clamped_step(q, dq, joint_lower, joint_upper)
     return q
+
+
+@wp.func
+def arm_angles(joint_q: wp.array[wp.float32], start: int) -> vec7:
+    """The 7 arm angles starting at coordinate ``start``."""
+    q = vec7()
+    for i in range(7):
+        q[i] = joint_q[start + i]
+    return q
+
+
+@wp.func
+def write_capped_targets(
+    q0: vec7, q: vec7, joint_lower: wp.array[wp.float32], joint_upper: wp.array[wp.float32],
+    max_joint_step: wp.array[wp.float32], start: int, joint_target_q: wp.array[wp.float32],
+):
+    """Write the step q0 -> q, scaled so no joint exceeds its ``max_joint_step``, as joint targets."""
+    # Scale the whole step so the fastest joint moves at its limit: clipping joints one by one
+    # would bend the TCP path (the hand sagged 6-14 cm on fast moves away from the base).
+    ratio = float(1.0)
+    for i in range(7):
+        ratio = wp.max(ratio, wp.abs(q[i] - q0[i]) / max_joint_step[i])
+    for i in range(7):
+        joint_target_q[start + i] = wp.clamp(q0[i] + (q[i] - q0[i]) / ratio, joint_lower[i], joint_upper[i])
 
 
 @wp.kernel
@@ -152,18 +193,10 @@ def solve_tcp_ik(
     w, arm = wp.tid()
     start = arm_q_start[w, arm]
     base = joint_X_p[arm_root_joint[w, arm]]
-    q0 = vec7()
-    for i in range(7):
-        q0[i] = joint_q[start + i]
+    q0 = arm_angles(joint_q, start)
     q = dls_solve(base, q0, dh, tcp_in_link7, tcp_target_pos[w, arm], tcp_target_rot[w, arm], joint_lower,
                   joint_upper, damping, iterations)
-    # Scale the whole step so the fastest joint moves at its limit: clipping joints one by one
-    # would bend the TCP path (the hand sagged 6-14 cm on fast moves away from the base).
-    ratio = float(1.0)
-    for i in range(7):
-        ratio = wp.max(ratio, wp.abs(q[i] - q0[i]) / max_joint_step[i])
-    for i in range(7):
-        joint_target_q[start + i] = wp.clamp(q0[i] + (q[i] - q0[i]) / ratio, joint_lower[i], joint_upper[i])
+    write_capped_targets(q0, q, joint_lower, joint_upper, max_joint_step, start, joint_target_q)
 
 
 @wp.kernel
@@ -214,3 +247,81 @@ def solve_start_poses_kernel(
     errors[s, 1] = wp.length(orientation_error(tcp_target_rot, wp.transform_get_rotation(tcp)))
     for i in range(7):
         poses[s, i] = q[i]
+
+
+_TAPE_IK_KERNELS: dict[int, wp.Kernel] = {}
+
+
+def tape_tcp_ik_kernel(iterations: int) -> wp.Kernel:
+    """:func:`solve_tcp_ik` with its DLS loop unrolled ``iterations`` times, for ``wp.Tape``.
+
+    Warp's adjoint of a loop over a runtime count (``range(iterations)``) does not replay the
+    joint angles each iteration started from, so the tape's gradient of :func:`solve_tcp_ik` is
+    wrong (off by 10-100 % in the finite-difference test, tests/test_diff_kernels.py). Unrolled,
+    each iteration is straight-line code with its own adjoint. Same arguments as
+    :func:`solve_tcp_ik` (``iterations`` must match the one compiled in). The env keeps the
+    dynamic loop: one compiled kernel for every ``IKConfig.iterations``.
+    """
+    if not 1 <= iterations <= 32:
+        raise ValueError(f"iterations must be in [1, 32], got {iterations}")
+    if iterations in _TAPE_IK_KERNELS:
+        return _TAPE_IK_KERNELS[iterations]
+    unrolled = iterations  # the kernel's own ``iterations`` argument would shadow it in wp.static
+
+    def solve_tcp_ik_unrolled(
+        joint_q: wp.array[wp.float32],
+        arm_q_start: wp.array2d[wp.int32],
+        arm_root_joint: wp.array2d[wp.int32],
+        joint_X_p: wp.array[wp.transform],
+        tcp_target_pos: wp.array2d[wp.vec3],
+        tcp_target_rot: wp.array2d[wp.quat],
+        dh: wp.array[wp.vec3],
+        tcp_in_link7: wp.transform,
+        joint_lower: wp.array[wp.float32],
+        joint_upper: wp.array[wp.float32],
+        max_joint_step: wp.array[wp.float32],
+        damping: float,
+        iterations: int,
+        # outputs
+        joint_target_q: wp.array[wp.float32],
+    ):
+        """One thread per (world, arm): as :func:`solve_tcp_ik`, DLS loop unrolled."""
+        w, arm = wp.tid()
+        start = arm_q_start[w, arm]
+        base = joint_X_p[arm_root_joint[w, arm]]
+        q0 = arm_angles(joint_q, start)
+        q = q0
+        for _it in range(wp.static(unrolled)):
+            dq = dls_step(base, q, dh, tcp_in_link7, tcp_target_pos[w, arm], tcp_target_rot[w, arm], damping)
+            q = clamped_step(q, dq, joint_lower, joint_upper)
+        write_capped_targets(q0, q, joint_lower, joint_upper, max_joint_step, start, joint_target_q)
+
+    solve_tcp_ik_unrolled.__name__ = solve_tcp_ik_unrolled.__qualname__ = f"solve_tcp_ik_unrolled_{iterations}"
+    kernel = wp.kernel(module="unique")(solve_tcp_ik_unrolled)
+    _TAPE_IK_KERNELS[iterations] = kernel
+    return kernel
+
+
+# --- host side ----------------------------------------------------------------------------
+def tcp_ik_targets(
+    *, joint_q: wp.array, arm_q_start: wp.array, arm_root_joint: wp.array, joint_X_p: wp.array,
+    tcp_target_pos: wp.array, tcp_target_rot: wp.array, dh: wp.array, tcp_in_link7: wp.transform,
+    joint_lower: wp.array, joint_upper: wp.array, max_joint_step: wp.array, damping: float, iterations: int,
+    joint_target_q: wp.array,
+):
+    """Arm joint targets (entries of ``joint_target_q``) that bring every TCP to its target pose, with
+    the tape-ready kernel (:func:`tape_tcp_ik_kernel`): differentiable w.r.t. ``joint_q`` and the
+    targets almost everywhere (the joint-limit clamps and the step-scaling max are piecewise smooth)."""
+    wp.launch(tape_tcp_ik_kernel(iterations), dim=tcp_target_pos.shape, device=joint_q.device, inputs=[
+        joint_q, arm_q_start, arm_root_joint, joint_X_p, tcp_target_pos, tcp_target_rot, dh, tcp_in_link7,
+        joint_lower, joint_upper, max_joint_step, damping, iterations,
+    ], outputs=[joint_target_q])
+
+
+def tcp_poses(
+    *, joint_q: wp.array, arm_q_start: wp.array, arm_root_joint: wp.array, joint_X_p: wp.array, dh: wp.array,
+    tcp_in_link7: wp.transform, tcp_pose: wp.array,
+):
+    """(N, 2) TCP poses from the arms' joint angles (DH forward kinematics; differentiable)."""
+    wp.launch(compute_tcp_pose, dim=tcp_pose.shape, device=joint_q.device,
+              inputs=[joint_q, arm_q_start, arm_root_joint, joint_X_p, dh, tcp_in_link7], outputs=[tcp_pose])

@@ -48,8 +48,9 @@ def update_tcp_motion_kernel(
     reset_mask: wp.array[wp.int32],  # (N,) 1: the world was just reset (no velocity history)
     update_unmasked: int,  # 1: also advance the worlds that were not reset
     inv_control_dt: float,
+    tcp_prev_in: wp.array2d[wp.vec3],  # (N, 2) TCP position of the previous control step
     # outputs
-    tcp_prev: wp.array2d[wp.vec3],  # (N, 2) TCP position of the previous control step
+    tcp_prev: wp.array2d[wp.vec3],  # (N, 2) TCP position now, for the next step (the env passes tcp_prev_in itself)
     tcp_vel: wp.array2d[wp.vec3],  # (N, 2) finite-difference TCP velocity [m/s]
     tcp_target: wp.array2d[wp.vec3],  # (N, 2) reset worlds: the action filter restarts at the TCP
 ):
@@ -61,7 +62,7 @@ def update_tcp_motion_kernel(
         tcp_prev[w, arm] = p
         tcp_target[w, arm] = p
     elif update_unmasked != 0:
-        tcp_vel[w, arm] = (p - tcp_prev[w, arm]) * inv_control_dt
+        tcp_vel[w, arm] = (p - tcp_prev_in[w, arm]) * inv_control_dt
         tcp_prev[w, arm] = p
 
 
@@ -137,11 +138,15 @@ def compute_observations_kernel(
 # --- host side ----------------------------------------------------------------------------
 def update_tcp_motion(
     *, tcp_pose: wp.array, reset_mask: wp.array, update_unmasked: bool, inv_control_dt: float,
-    tcp_prev: wp.array, tcp_vel: wp.array, tcp_target: wp.array,
+    tcp_prev: wp.array, tcp_vel: wp.array, tcp_target: wp.array, tcp_prev_in: wp.array | None = None,
 ):
-    """TCP velocities over the last control step; reset worlds restart their history (and action filter) at the TCP."""
+    """TCP velocities over the last control step; reset worlds restart their history (and action filter) at the TCP.
+
+    ``tcp_prev_in`` (default: ``tcp_prev``, updated in place) is the previous position; pass a separate
+    array to record the launch on a ``wp.Tape``."""
+    prev = tcp_prev if tcp_prev_in is None else tcp_prev_in
     wp.launch(update_tcp_motion_kernel, dim=tcp_pose.shape, device=tcp_pose.device,
-              inputs=[tcp_pose, reset_mask, int(update_unmasked), inv_control_dt], outputs=[tcp_prev, tcp_vel, tcp_target])
+              inputs=[tcp_pose, reset_mask, int(update_unmasked), inv_control_dt, prev], outputs=[tcp_prev, tcp_vel, tcp_target])
 
 
 def compute_observations(

@@ -208,13 +208,16 @@ def _object_joint(model_builder: newton.ModelBuilder, body: int) -> int:
     raise KeyError(f"no joint has body {body} as its child")
 
 
-def build_scene(num_worlds: int, config: SceneConfig | None = None, device: str | None = None) -> Scene:
+def build_scene(num_worlds: int, config: SceneConfig | None = None, device: str | None = None,
+                requires_grad: bool = False) -> Scene:
     """Build the Newton model of ``num_worlds`` identical worlds and their index maps.
 
     Args:
         num_worlds: Number of worlds (>= 1).
         config: Scene geometry; defaults to :class:`SceneConfig`.
         device: Warp device (``"cpu"``, ``"cuda"``, ``"cuda:0"``); default: Warp's default.
+        requires_grad: Allocate gradient buffers for the model's arrays (differentiable solvers,
+            ``bimanual_newton.diff``); the env never does.
     """
     if num_worlds < 1:
         raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
@@ -225,7 +228,7 @@ def build_scene(num_worlds: int, config: SceneConfig | None = None, device: str 
     scene = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
     scene.replicate(world, num_worlds)
-    model = scene.finalize(device=device)
+    model = scene.finalize(device=device, requires_grad=requires_grad)
 
     bodies = world.body_count
     joints = world.joint_count
