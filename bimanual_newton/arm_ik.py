@@ -28,6 +28,28 @@ class IKConfig:
             raise ValueError(f"IKConfig.iterations must be in [1, 32], got {self.iterations}")
 
 
+@dataclass
+class TcpKinematics:
+    """The Panda's DH table, TCP offset and joint limits as the IK kernels take them."""
+
+    dh: wp.array  # (7,) vec3 modified-DH rows (a, d, alpha)
+    tcp_in_link7: wp.transform
+    joint_lower: wp.array  # (7,) [rad]
+    joint_upper: wp.array  # (7,) [rad]
+    max_joint_step: wp.array  # (7,) velocity limit x control period [rad]
+
+    @classmethod
+    def build(cls, control_dt: float, device) -> TcpKinematics:
+        return cls(
+            dh=wp.array([wp.vec3(*row) for row in PANDA_DH], dtype=wp.vec3, device=device),
+            tcp_in_link7=wp.transform(wp.vec3(0.0, 0.0, FLANGE_D + TCP_OFFSET),
+                                      wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), HAND_YAW)),
+            joint_lower=wp.array(JOINT_LOWER, dtype=wp.float32, device=device),
+            joint_upper=wp.array(JOINT_UPPER, dtype=wp.float32, device=device),
+            max_joint_step=wp.array([v * control_dt for v in JOINT_VELOCITY_LIMIT], dtype=wp.float32, device=device),
+        )
+
+
 class ArmIK:
     """TCP forward kinematics and damped-least-squares IK for both arms of every world."""
 
@@ -35,13 +57,9 @@ class ArmIK:
         self.sim = sim
         self.config = config or IKConfig()
         dev = sim.device
-        self.dh = wp.array([wp.vec3(*row) for row in PANDA_DH], dtype=wp.vec3, device=dev)
-        self.joint_lower = wp.array(JOINT_LOWER, dtype=wp.float32, device=dev)
-        self.joint_upper = wp.array(JOINT_UPPER, dtype=wp.float32, device=dev)
-        self.max_joint_step = wp.array([v * sim.config.control_dt for v in JOINT_VELOCITY_LIMIT], dtype=wp.float32, device=dev)
-        self.tcp_in_link7 = wp.transform(
-            wp.vec3(0.0, 0.0, FLANGE_D + TCP_OFFSET), wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), HAND_YAW)
-        )
+        k = TcpKinematics.build(sim.config.control_dt, dev)
+        self.dh, self.tcp_in_link7 = k.dh, k.tcp_in_link7
+        self.joint_lower, self.joint_upper, self.max_joint_step = k.joint_lower, k.joint_upper, k.max_joint_step
         self.tcp_pose = wp.zeros((sim.num_worlds, NUM_ARMS), dtype=wp.transform, device=dev)
         """(N, 2) TCP pose of each arm, written by :meth:`forward`."""
 
