@@ -52,6 +52,7 @@ if [ "$mode" = "toy" ]; then
     timeout 300 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes "${TOY_MINUTES:-2}" \
       --relabel $relabel --eval-every 100 --log-every 100 --log-dir /tmp/toy_$relabel ${TOY_ARGS:-} 2>&1 \
       | grep -v "^Module" | tee "$OUT/toy_$relabel.log" | tail -15
+    cp /tmp/toy_$relabel/metrics.jsonl "$OUT/toy_${relabel}_metrics.jsonl"
   done
 fi
 if [ "$mode" = "core" ]; then
@@ -64,7 +65,7 @@ if [ "$mode" = "core" ]; then
     --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
   timeout 150 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 2 --eval-every 100 \
     --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -8
-  cp /tmp/sac/events.* /tmp/toy_object/events.* "$OUT/" 2>/dev/null
+  cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"; cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
 fi
 if [ "$mode" = "sac" ]; then
   # Issue 11: training at 4096 envs; the progress line carries env steps/s, updates/s, success, curricula.
@@ -72,5 +73,5 @@ if [ "$mode" = "sac" ]; then
   resume=""; [ -f /tmp/sac/checkpoint.pt ] && resume="--resume /tmp/sac/checkpoint.pt"
   timeout 580 python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-7}" --log-dir /tmp/sac \
     --log-every 20 $resume ${SAC_ARGS:-} 2>&1 | grep -v "^Module" | tee "$OUT/sac.log" | tail -60
-  cp /tmp/sac/events.* "$OUT/" 2>/dev/null; ls -la /tmp/sac
+  cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"; ls -la /tmp/sac
 fi

@@ -43,3 +43,25 @@ def test_the_png_draws_every_run(tmp_path):
 def test_a_missing_log_dir_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere"):
         read_scalars(str(tmp_path / "nowhere"))
+
+
+def test_a_training_run_is_read_from_its_metrics_file_as_from_tensorboard(tmp_path):
+    """train.sac writes every logged scalar to metrics.jsonl and TensorBoard: both read the same."""
+    import os
+
+    from tools.plot_training import read_metrics
+    from train import cli
+
+    yaml = tmp_path / "toy.yaml"
+    yaml.write_text("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
+                    "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, log_every: 2}\n")
+    args = cli.parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", "6",
+                           "--log-dir", str(tmp_path / "run"), "--config", str(yaml)])
+    cli.build_runner(cli.build_configs(args)).run()
+    from_jsonl = read_metrics(str(tmp_path / "run" / "metrics.jsonl"))
+    os.remove(tmp_path / "run" / "metrics.jsonl")
+    from_events = read_scalars(str(tmp_path / "run"))
+    assert from_jsonl["perf/env_steps_per_s"][0].tolist() == [16, 32, 48]  # 8 worlds x 2 iterations per log
+    for tag in ("loss/critic", "time/train_seconds", "curriculum/table_gap"):
+        assert np.array_equal(from_jsonl[tag][0], from_events[tag][0])
+        np.testing.assert_allclose(from_jsonl[tag][1], from_events[tag][1], rtol=1e-6)

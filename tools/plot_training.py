@@ -12,6 +12,7 @@ success lines rise while the curriculum lines step up towards their final values
 from __future__ import annotations
 
 import argparse
+import json
 import os
 
 import numpy as np
@@ -26,11 +27,15 @@ PANELS = (
 
 
 def read_scalars(log_dir: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{tag: (env steps, values)} of every scalar in the TensorBoard event files of ``log_dir``."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
+    """{tag: (env steps, values)} of every scalar of a run: its ``metrics.jsonl`` (written by
+    train.sac with or without TensorBoard) or else its TensorBoard event files."""
     if not os.path.isdir(log_dir):
         raise FileNotFoundError(f"log dir {log_dir!r} does not exist")
+    metrics = os.path.join(log_dir, "metrics.jsonl")
+    if os.path.isfile(metrics):
+        return read_metrics(metrics)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     acc = EventAccumulator(log_dir, size_guidance={"scalars": 0})
     acc.Reload()
     tags = acc.Tags()["scalars"]
@@ -41,6 +46,22 @@ def read_scalars(log_dir: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         events = acc.Scalars(tag)
         out[tag] = (np.array([e.step for e in events], np.int64), np.array([e.value for e in events], np.float64))
     return out
+
+
+def read_metrics(path: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{tag: (env steps, values)} from a ``metrics.jsonl`` (one JSON object per log line)."""
+    series: dict[str, tuple[list, list]] = {}
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                row = json.loads(line)
+                step = row.pop("env_steps")
+                for tag, value in row.items():
+                    series.setdefault(tag, ([], []))[0].append(step)
+                    series[tag][1].append(value)
+    if not series:
+        raise ValueError(f"no scalars in {path!r}")
+    return {tag: (np.array(s, np.int64), np.array(v, np.float64)) for tag, (s, v) in series.items()}
 
 
 def minutes_at(scalars: dict, steps: np.ndarray) -> np.ndarray:

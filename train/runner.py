@@ -13,6 +13,7 @@ the counters; the replay buffer is not saved: a resumed run refills it (``warmup
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import signal
 import time
@@ -26,6 +27,8 @@ from .replay import ReplayBuffer
 from .sac import SAC
 
 CHECKPOINT_NAME = "checkpoint.pt"
+METRICS_NAME = "metrics.jsonl"
+"""Every logged scalar, one JSON object per log line (also without TensorBoard)."""
 
 
 @dataclass(frozen=True)
@@ -194,7 +197,7 @@ class Runner:
             self.save()
             for s, handler in previous.items():
                 signal.signal(s, handler)
-            if self._writer is not None:
+            if self._writer:
                 self._writer.close()
         return scalars
 
@@ -263,8 +266,6 @@ class Runner:
 
     def log(self, losses: dict, steps_per_s: float, updates_per_s: float) -> dict:
         """Scalars of the last ``log_every`` iterations; rank 0 prints and writes them (every rank calls)."""
-        from torch.utils.tensorboard import SummaryWriter
-
         stats = self.success_table()
         self.env.clear_episode_stats()
         scalars = {k: float(v) for k, v in losses.items()}
@@ -289,11 +290,7 @@ class Runner:
             evaluated = f" | eval {scalars['eval/success']:.3f}"
         if not self.distributed.is_main:
             return scalars
-        if self._writer is None:
-            self._writer = SummaryWriter(self.train.log_dir)
-        for key, value in scalars.items():
-            self._writer.add_scalar(key, value, self.env_steps)
-        self._writer.add_scalar("time/train_seconds", self.train_seconds, self.env_steps)
+        self.write_scalars({**scalars, "time/train_seconds": self.train_seconds})
         cur = self.env.curriculum_values
         eta = ""
         if self.train.max_minutes > 0:
@@ -305,6 +302,23 @@ class Runner:
               f" | q {scalars.get('q/mean', float('nan')):.2f} alpha {scalars.get('alpha', float('nan')):.4f}{split}{eta}",
               flush=True)
         return scalars
+
+    def write_scalars(self, scalars: dict[str, float]):
+        """One line of ``metrics.jsonl`` in the log dir (always) and TensorBoard scalars (when
+        the tensorboard package is installed), at the current env-step count."""
+        with open(os.path.join(self.train.log_dir, METRICS_NAME), "a") as f:
+            f.write(json.dumps({"env_steps": self.env_steps, **scalars}) + "\n")
+        if self._writer is None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                self._writer = False
+                print("tensorboard is not installed: scalars go to metrics.jsonl only", flush=True)
+            else:
+                self._writer = SummaryWriter(self.train.log_dir)
+        if self._writer:
+            for key, value in scalars.items():
+                self._writer.add_scalar(key, value, self.env_steps)
 
     # --- checkpoints ----------------------------------------------------------------
     def state_dict(self) -> dict:
