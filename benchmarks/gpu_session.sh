@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|core|sac]
+# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|core|diff|sac]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -66,6 +66,11 @@ if [ "$mode" = "core" ]; then
   timeout 150 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 2 --eval-every 100 \
     --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -8
   cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"; cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
+fi
+if [ "$mode" = "diff" ]; then
+  # Issue 12: gradient of a 16-step rollout at 1024 worlds, forward vs forward + backward.
+  timeout 400 python -m benchmarks.diff_speed --device cuda --num-worlds 1024 --repeats 3 \
+    --out "$OUT/diff_speed.jsonl" 2>&1 | grep -v "^Module" | tail -6
 fi
 if [ "$mode" = "sac" ]; then
   # Issue 11: training at 4096 envs; the progress line carries env steps/s, updates/s, success, curricula.
