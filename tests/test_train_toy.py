@@ -72,6 +72,27 @@ def test_toy_starts_a_block_in_hand_at_the_configured_rate_and_carries_it():
     assert (rise[~in_hand] == 0).all()
 
 
+def test_toy_truncates_idle_episodes_as_the_env():
+    """No block moved more than idle_motion for idle_steps steps: truncated with end reason "idle";
+    a world carrying its block keeps going."""
+    from bimanual_newton.config import TaskConfig
+
+    task = TaskConfig(steps_per_object=50, idle_steps=4, start_in_hand_prob=1.0)
+    env = ToyEnv(2, "cpu", ToyConfig(task=task, opposite_goal_prob=0.0, seed=4))
+    env.reset()
+    still = torch.tensor([0.0, 0.0, 0.0, 1.0]).repeat(2)  # open: world 0 drops its block, then nothing moves
+    carry = torch.tensor([0.0, 0.0, 0.0, -1.0]).repeat(2)
+    sway = 1.0
+    for step in range(1, 6):
+        sway = -sway  # world 1 carries its block back and forth across y
+        carry[1] = carry[5] = 0.5 * sway
+        obs, _, terminated, truncated, info = env.step(torch.stack((still, carry)))
+        ended_idle = END_REASONS[int(info["end_reason"][0])] == "idle"
+        # Step 1 drops the block (it moves); steps 2..5 are still: the 4th still step ends it.
+        assert bool(truncated[0]) == ended_idle == (step == 5), step
+        assert not (terminated[1] or truncated[1]), step
+
+
 def toy_success(policy, config: ToyConfig, worlds: int = 256) -> float:
     """Deterministic success rate over one episode per world on a fresh toy env."""
     env = ToyEnv(worlds, "cpu", config)

@@ -32,6 +32,7 @@ from scenes.scene import SceneConfig
 
 END_RUNNING, END_SUCCESS = END_REASONS.index("running"), END_REASONS.index("success")
 END_TIME_LIMIT, END_FELL = END_REASONS.index("time limit"), END_REASONS.index("block fell")
+END_IDLE = END_REASONS.index("idle")
 CONTROL_DT = 0.1
 """Seconds per step, as the env's 10 Hz control (hand velocities are in m/s)."""
 
@@ -82,6 +83,7 @@ class ToyEnv:
         self.hand_vel = z(n, 2, 3)
         self.closed = z(n, 2, dtype=torch.bool)
         self.block = z(n, k, 3)
+        self._last_block = z(n, k, 3)  # block positions after the previous step (idle rule)
         self.holder = torch.full((n, k), -1, dtype=torch.long, device=dev)  # hand holding each block, -1 none
         self.grip_offset = z(n, k, 3)  # block centre - holding hand
         self.goal = z(n, k, 3)
@@ -91,6 +93,7 @@ class ToyEnv:
         self.num_handovers = z(n, dtype=torch.int32)
         self.episode_step = z(n, dtype=torch.int32)
         self.success_steps = z(n, dtype=torch.int32)
+        self.idle_count = z(n, dtype=torch.int32)
         self.episode_length = z(n, dtype=torch.int32)
         self.end_reason = z(n, dtype=torch.int32)
         self.success = z(n, dtype=torch.bool)
@@ -198,10 +201,16 @@ class ToyEnv:
         self.success_steps = torch.where(success, self.success_steps + 1, torch.zeros_like(self.success_steps))
         term = success & (self.success_steps > task.steps_after_success)
         limit = self.episode_step >= task.steps_per_object * self.num_objects
-        trunc = ~term & (limit | self._fell)
+        # As the env: truncate once no block moved more than idle_motion for idle_steps steps.
+        moved = ((self.block - self._last_block).norm(dim=-1) * self.mask).amax(-1) > task.idle_motion
+        self.idle_count = torch.where(moved, torch.zeros_like(self.idle_count), self.idle_count + 1)
+        self._last_block = self.block.clone()
+        idle = self.idle_count >= task.idle_steps
+        trunc = ~term & (limit | self._fell | idle)
         self.terminated.copy_(term)
         self.truncated.copy_(trunc)
         reason = torch.full_like(self.end_reason, END_RUNNING)
+        reason = torch.where(trunc & idle, torch.full_like(reason, END_IDLE), reason)
         reason = torch.where(trunc & limit, torch.full_like(reason, END_TIME_LIMIT), reason)
         reason = torch.where(trunc & self._fell, torch.full_like(reason, END_FELL), reason)
         self.end_reason.copy_(torch.where(term, torch.full_like(reason, END_SUCCESS), reason))
@@ -250,6 +259,8 @@ class ToyEnv:
         zero = torch.zeros_like(self.episode_step)
         self.episode_step = torch.where(done, zero, self.episode_step)
         self.success_steps = torch.where(done, zero, self.success_steps)
+        self.idle_count = torch.where(done, zero, self.idle_count)
+        self._last_block = torch.where(done.view(n, 1, 1), self.block, self._last_block)
 
     # --- observations ---------------------------------------------------------------
     def _empty_obs(self) -> Observation:
