@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|core|diff|sac]
+# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|core|one|diff|sac]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -66,6 +66,18 @@ if [ "$mode" = "core" ]; then
   timeout 150 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 2 --eval-every 100 \
     --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -8
   cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"; cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
+fi
+if [ "$mode" = "one" ]; then
+  # Everything of issue 11 that fits one call of ~8 minutes (device time left for a single call):
+  # updates/s at batch 4096 (eager, bf16), the toy at scale, then the sim's training run (compiles first).
+  timeout 110 python -m benchmarks.sac_speed --device cuda --updates 100 --variants eager bf16 \
+    --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
+  timeout 120 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 1.5 --eval-every 100 \
+    --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -6
+  cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
+  timeout ${SIM_TIMEOUT:-240} python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-3.3}" \
+    --log-dir /tmp/sac --log-every 20 ${SAC_ARGS:-} 2>&1 | grep -v "^Module" | tee "$OUT/sac.log" | tail -14
+  cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"
 fi
 if [ "$mode" = "diff" ]; then
   # Issue 12: gradient of a 16-step rollout at 1024 worlds, forward vs forward + backward.
