@@ -53,7 +53,9 @@ class ToyConfig:
     x is half the block length, so a block can be held by either end."""
     hand_noise: float = 0.05
     """Start hand position: above the table centre, 0.22 m up, +-this in x and y."""
-    task: TaskConfig = field(default_factory=lambda: TaskConfig(steps_per_object=50))
+    task: TaskConfig = field(default_factory=lambda: TaskConfig(steps_per_object=25, idle_steps=10))
+    """Shorter episodes than the env's, cut after 10 still steps: most of a failed episode is steps in
+    which nothing moves, and they crowd the decisive ones out of the replay (RESULTS.md, toy)."""
     scene: SceneConfig = field(default_factory=SceneConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
     seed: int = 0
