@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|core|one|diff|sac]
+# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|core|one|mini|diff|sac]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -66,6 +66,14 @@ if [ "$mode" = "core" ]; then
   timeout 150 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 2 --eval-every 100 \
     --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -8
   cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"; cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
+fi
+if [ "$mode" = "mini" ]; then
+  # ~4 minutes: updates/s at batch 4096 (eager, bf16) and the toy at scale (no Warp compile needed).
+  timeout 100 python -m benchmarks.sac_speed --device cuda --updates 60 --warmup 10 --variants eager bf16 \
+    --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
+  timeout 110 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes ${TOY_MINUTES:-1.4} \
+    --eval-every 100 --log-every 50 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -6
+  cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
 fi
 if [ "$mode" = "one" ]; then
   # Everything of issue 11 that fits one call of ~8 minutes (device time left for a single call):
