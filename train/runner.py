@@ -62,8 +62,6 @@ class TrainConfig:
     object count x handover count (``Runner.evaluate``), logged and on the progress line."""
     torch_threads: int = 1
     """CPU threads for torch ops (1: no spin-waiting on a shared CPU; 0: torch's default)."""
-    cuda_graph: bool = False
-    """Capture the update in a CUDA graph (not implemented yet; GPU tuning)."""
 
     def __post_init__(self):
         if self.env not in ("sim", "toy"):
@@ -75,8 +73,6 @@ class TrainConfig:
                      "torch_threads", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if self.cuda_graph:
-            raise NotImplementedError("TrainConfig.cuda_graph: CUDA-graph capture of the update is not implemented yet")
 
 
 def as_tensor(x) -> torch.Tensor:
