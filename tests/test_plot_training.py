@@ -65,3 +65,22 @@ def test_a_training_run_is_read_from_its_metrics_file_as_from_tensorboard(tmp_pa
     for tag in ("loss/critic", "time/train_seconds", "curriculum/table_gap"):
         assert np.array_equal(from_jsonl[tag][0], from_events[tag][0])
         np.testing.assert_allclose(from_jsonl[tag][1], from_events[tag][1], rtol=1e-6)
+
+
+def test_training_logs_without_tensorboard(tmp_path, monkeypatch):
+    """The GPU machine's bundle has no tensorboard: a run still logs every scalar to metrics.jsonl."""
+    import sys
+
+    from tools.plot_training import read_metrics
+    from train import cli
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import raises ImportError
+    yaml = tmp_path / "toy.yaml"
+    yaml.write_text("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
+                    "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, log_every: 2}\n")
+    args = cli.parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", "4",
+                           "--log-dir", str(tmp_path / "run"), "--config", str(yaml)])
+    cli.build_runner(cli.build_configs(args)).run()
+    written = sorted(p.name for p in (tmp_path / "run").iterdir())
+    assert not any(n.startswith("events.out") for n in written) and "checkpoint.pt" in written
+    assert read_metrics(str(tmp_path / "run" / "metrics.jsonl"))["loss/critic"][0].tolist() == [16, 32]
