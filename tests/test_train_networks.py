@@ -114,3 +114,18 @@ def test_phasic_mask_hides_handover_slots_until_local_done():
     tokens[1, 0, goal] = torch.tensor([-0.5, 0.01, 0.02])  # world 1: local block at its goal
     mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
     assert phasic_mask(tokens, mask, d).tolist() == [[1.0, 0.0, 0.0], [1.0, 1.0, 0.0]]
+
+
+def test_policy_sampling_traces_under_torch_compile():
+    """``--compile``: the tanh-Gaussian sample traces with dynamic batch sizes and draws what eager draws."""
+    from train.networks import tanh_gaussian
+
+    compiled = torch.compile(tanh_gaussian, backend="eager", dynamic=True, fullgraph=True)
+    for batch in (6, 10):
+        mean, log_std = torch.randn(batch, 4), torch.full((batch, 4), -1.0)
+        torch.manual_seed(3)
+        expected = tanh_gaussian(mean, log_std)
+        torch.manual_seed(3)
+        got = compiled(mean, log_std)
+        for e, g in zip(expected, got):
+            torch.testing.assert_close(g, e)

@@ -151,7 +151,10 @@ def tanh_gaussian(mean: torch.Tensor, log_std: torch.Tensor, deterministic: bool
     if deterministic:
         u = mean
     else:
-        u = mean + log_std.exp() * torch.randn(mean.shape, device=mean.device, dtype=mean.dtype, generator=generator)
+        # randn_like without a generator: torch.compile cannot trace randn(shape, generator=None).
+        noise = torch.randn_like(mean) if generator is None else torch.randn(
+            mean.shape, device=mean.device, dtype=mean.dtype, generator=generator)
+        u = mean + log_std.exp() * noise
     gauss = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * torch.log(torch.tensor(2 * torch.pi))
     # log(1 - tanh(u)^2) written stably: 2 (log 2 - u - softplus(-2u)).
     correction = 2.0 * (torch.log(torch.tensor(2.0)) - u - F.softplus(-2.0 * u))
