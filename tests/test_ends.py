@@ -243,9 +243,12 @@ def test_a_non_finite_hand_ends_that_world_alone():
     assert out["reward"][0] == -1.0 and not out["success"][0]
     assert read(env, "episode_step").tolist() == [0, steps_before[1] + 1]
     assert np.array_equal(env.curriculum_stats.numpy(), stats_before)
+    g = torch.Generator().manual_seed(5)
     for _ in range(3):
-        obs, _, _, truncated, _ = env.step(torch.rand(N, ACTION_DIM) * 2 - 1)
-        assert torch.isfinite(obs.policy).all() and not truncated.any()
+        # Small seeded moves: full random actions could drive a pad into the table (a truncation
+        # this test is not about), and the global RNG depends on the tests run before.
+        obs, _, _, truncated, info = env.step(0.6 * torch.rand(N, ACTION_DIM, generator=g) - 0.3)
+        assert torch.isfinite(obs.policy).all() and not truncated.any(), info["end_reason"]
     assert np.isfinite(sim.state_0.joint_q.numpy()).all()
 
 
