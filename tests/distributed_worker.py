@@ -6,27 +6,16 @@ import os
 
 import torch
 
-TOY_YAML = ("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
-            "sac: {batch_size: 32}\nreplay: {capacity: 4096}\n"
-            "train: {warmup_steps: 2, log_every: 2}\ntoy: {scene: {max_objects: 2}}\n")
-
 
 def run_rank(rank: int, world_size: int, port: int, out_dir: str, iterations: int):
     os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank),
                        "WORLD_SIZE": str(world_size), "LOCAL_RANK": str(rank)})
-    from train import cli
+    from tests.toy_runs import tiny_toy_runner
     from train.distributed import init_distributed, shutdown_distributed
 
-    yaml = os.path.join(out_dir, "toy.yaml")
-    if rank == 0:
-        with open(yaml, "w") as f:
-            f.write(TOY_YAML)
     distributed, _ = init_distributed("cpu")
-    torch.distributed.barrier()
     # Each rank its own log dir, so the test can see which rank wrote what (real runs share one).
-    args = cli.parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", str(iterations),
-                           "--log-dir", os.path.join(out_dir, f"log{rank}"), "--config", yaml])
-    runner = cli.build_runner(cli.build_configs(args), distributed)
+    runner = tiny_toy_runner(os.path.join(out_dir, f"log{rank}"), iterations, distributed)
     runner.run()
     # A rank-specific fake outcome: rank r reports r + 1 successes of 10 one-object episodes.
     env = runner.env

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.toy_runs import tiny_toy_runner
 from tools.plot_training import minutes_at, plot_runs, read_scalars
 
 
@@ -50,14 +51,8 @@ def test_a_training_run_is_read_from_its_metrics_file_as_from_tensorboard(tmp_pa
     import os
 
     from tools.plot_training import read_metrics
-    from train import cli
 
-    yaml = tmp_path / "toy.yaml"
-    yaml.write_text("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
-                    "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, log_every: 2}\n")
-    args = cli.parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", "6",
-                           "--log-dir", str(tmp_path / "run"), "--config", str(yaml)])
-    cli.build_runner(cli.build_configs(args)).run()
+    tiny_toy_runner(tmp_path / "run", 6).run()
     from_jsonl = read_metrics(str(tmp_path / "run" / "metrics.jsonl"))
     os.remove(tmp_path / "run" / "metrics.jsonl")
     from_events = read_scalars(str(tmp_path / "run"))
@@ -72,15 +67,9 @@ def test_training_logs_without_tensorboard(tmp_path, monkeypatch):
     import sys
 
     from tools.plot_training import read_metrics
-    from train import cli
 
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import raises ImportError
-    yaml = tmp_path / "toy.yaml"
-    yaml.write_text("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
-                    "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, log_every: 2}\n")
-    args = cli.parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", "4",
-                           "--log-dir", str(tmp_path / "run"), "--config", str(yaml)])
-    cli.build_runner(cli.build_configs(args)).run()
+    tiny_toy_runner(tmp_path / "run", 4).run()
     written = sorted(p.name for p in (tmp_path / "run").iterdir())
     assert not any(n.startswith("events.out") for n in written) and "checkpoint.pt" in written
     assert read_metrics(str(tmp_path / "run" / "metrics.jsonl"))["loss/critic"][0].tolist() == [16, 32]

@@ -9,6 +9,7 @@ import torch
 import torch.multiprocessing as mp
 
 from tests.distributed_worker import run_rank
+from tests.toy_runs import tiny_toy_runner
 
 ITERATIONS = 6
 
@@ -53,12 +54,8 @@ def test_only_rank_0_writes_logs_and_checkpoints(two_ranks):
 
 
 def test_a_two_rank_checkpoint_resumes_in_one_process(two_ranks, tmp_path):
-    from train import cli
-
     out, (r0, _) = two_ranks
-    args = cli.parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", str(ITERATIONS + 2),
-                           "--log-dir", str(tmp_path), "--config", str(out / "toy.yaml")])
-    runner = cli.build_runner(cli.build_configs(args))
+    runner = tiny_toy_runner(tmp_path / "resumed", ITERATIONS + 2)
     runner.load(str(out / "log0" / "checkpoint.pt"))
     assert runner.iteration == r0["iteration"] == ITERATIONS
     assert runner.env_steps == r0["env_steps"] == 2 * 8 * ITERATIONS  # counted over both ranks

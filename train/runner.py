@@ -149,11 +149,11 @@ class Runner:
     def run(self) -> dict:
         """Train; returns the last logged scalars."""
         cfg = self.train
-        if self.distributed.is_main:
+        d = self.distributed
+        if d.is_main:
             os.makedirs(cfg.log_dir, exist_ok=True)
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         obs = self.env.reset()
-        d = self.distributed
         d.broadcast_(self._shared_tensors())  # one starting point on every rank (a resume included)
         start = last_log = last_ckpt = time.perf_counter()
         base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
@@ -241,7 +241,7 @@ class Runner:
         d, cfg = self.distributed, self.train
         if not d.active:
             return self._stop or self._limit_reached(seconds)
-        if cfg.max_iterations > 0 and self.iteration >= cfg.max_iterations:
+        if self._iterations_done():
             return True
         at_log_point = self.iteration > 0 and self.iteration % cfg.log_every == 0
         return at_log_point and d.agree(self._stop or self._limit_reached(seconds), self.device)
@@ -250,10 +250,11 @@ class Runner:
         a = self.agent
         return [*a.policy.parameters(), *a.critic.parameters(), *a.target_critic.parameters(), a.log_alpha.data]
 
+    def _iterations_done(self) -> bool:
+        return self.train.max_iterations > 0 and self.iteration >= self.train.max_iterations
+
     def _limit_reached(self, seconds: float) -> bool:
-        cfg = self.train
-        return ((cfg.max_iterations > 0 and self.iteration >= cfg.max_iterations)
-                or (cfg.max_minutes > 0 and seconds >= 60 * cfg.max_minutes))
+        return self._iterations_done() or (self.train.max_minutes > 0 and seconds >= 60 * self.train.max_minutes)
 
     # --- logging --------------------------------------------------------------------
     def success_table(self) -> torch.Tensor:
@@ -269,7 +270,8 @@ class Runner:
         scalars["success/all"] = float(stats[..., 0].sum() / done) if done > 0 else float("nan")
         for n, h in (stats[..., 1] > 0).nonzero().tolist():
             scalars[f"success/n{n}_h{h}"] = float(stats[n, h, 0] / stats[n, h, 1])
-        for key, value in self.env.curriculum_values.items():
+        cur = self.env.curriculum_values  # one device read per log
+        for key, value in cur.items():
             scalars[f"curriculum/{key}"] = value
         scalars.update({"perf/env_steps_per_s": steps_per_s, "perf/updates_per_s": updates_per_s})
         split = ""
@@ -287,7 +289,6 @@ class Runner:
         if not self.distributed.is_main:
             return scalars
         self.write_scalars({**scalars, "time/train_seconds": self.train_seconds})
-        cur = self.env.curriculum_values
         eta = ""
         if self.train.max_minutes > 0:
             left = max(60 * self.train.max_minutes - self.train_seconds, 0)

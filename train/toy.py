@@ -85,7 +85,6 @@ class ToyEnv:
         self.hand_vel = z(n, 2, 3)
         self.closed = z(n, 2, dtype=torch.bool)
         self.block = z(n, k, 3)
-        self._last_block = z(n, k, 3)  # block positions after the previous step (idle rule)
         self.holder = torch.full((n, k), -1, dtype=torch.long, device=dev)  # hand holding each block, -1 none
         self.grip_offset = z(n, k, 3)  # block centre - holding hand
         self.goal = z(n, k, 3)
@@ -127,9 +126,10 @@ class ToyEnv:
         if actions.shape != (self.num_envs, self.num_actions):
             raise ValueError(f"actions must have shape ({self.num_envs}, {self.num_actions}), got {tuple(actions.shape)}")
         a = actions.detach().to(self.torch_device).clamp(-1.0, 1.0).view(self.num_envs, 2, spaces.ARM_ACTION_DIM)
+        before = self.block.clone()  # for the idle rule
         self._move_hands(a[..., spaces.ACT_DELTA])
         self._grip(a[..., spaces.ACT_FINGER] < 0.0)
-        self._evaluate()
+        self._evaluate(before)
         self._write_obs(self._final_obs)
         done = self.terminated | self.truncated
         self._count_episodes(done)
@@ -193,7 +193,7 @@ class ToyEnv:
         self.block[..., 2] = torch.where(dropped, torch.full_like(self.block[..., 2], rest), self.block[..., 2])
         self._fell = (dropped & (self.block[..., 0].abs() < 0.5 * self.gap.unsqueeze(-1))).any(-1)
 
-    def _evaluate(self):
+    def _evaluate(self, block_before: torch.Tensor):
         task = self.config.task
         reward, success = compute_reward(self.block, self.goal, self.mask, task)
         self.reward.copy_(reward)
@@ -204,9 +204,8 @@ class ToyEnv:
         term = success & (self.success_steps > task.steps_after_success)
         limit = self.episode_step >= task.steps_per_object * self.num_objects
         # As the env: truncate once no block moved more than idle_motion for idle_steps steps.
-        moved = ((self.block - self._last_block).norm(dim=-1) * self.mask).amax(-1) > task.idle_motion
+        moved = ((self.block - block_before).norm(dim=-1) * self.mask).amax(-1) > task.idle_motion
         self.idle_count = torch.where(moved, torch.zeros_like(self.idle_count), self.idle_count + 1)
-        self._last_block = self.block.clone()
         idle = self.idle_count >= task.idle_steps
         trunc = ~term & (limit | self._fell | idle)
         self.terminated.copy_(term)
@@ -262,7 +261,6 @@ class ToyEnv:
         self.episode_step = torch.where(done, zero, self.episode_step)
         self.success_steps = torch.where(done, zero, self.success_steps)
         self.idle_count = torch.where(done, zero, self.idle_count)
-        self._last_block = torch.where(done.view(n, 1, 1), self.block, self._last_block)
 
     # --- observations ---------------------------------------------------------------
     def _empty_obs(self) -> Observation:
