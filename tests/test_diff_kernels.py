@@ -114,6 +114,18 @@ NUM_COORDS = 18 * N + 7 * N * K
 ACTIVE = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 1]], np.int32)
 
 
+def random_tcp_poses(rng, random_rotation: bool = False) -> wp.array:
+    """(N, 2) TCP transforms with positions in +-0.5 m and identity (or random unit) rotations, with gradients."""
+    tcp = np.zeros((N, 2, 7), np.float32)
+    tcp[..., :3] = rng.uniform(-0.5, 0.5, (N, 2, 3))
+    if random_rotation:
+        quat = rng.normal(size=(N, 2, 4))
+        tcp[..., 3:] = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    else:
+        tcp[..., 6] = 1.0
+    return arr(tcp, wp.transform, grad=True)
+
+
 def random_joint_q(rng) -> np.ndarray:
     """Arm angles within 0.3 rad of the ready pose (inside the limits), fingers mid-travel, unit block quats with w > 0.3."""
     q = np.zeros(NUM_COORDS, np.float32)
@@ -275,10 +287,7 @@ def test_action_gradient():
 def test_tcp_motion_gradient():
     """TCP velocity from this and the previous TCP position (previous position in its own array)."""
     rng = np.random.default_rng(7)
-    tcp = np.zeros((N, 2, 7), np.float32)
-    tcp[..., :3] = rng.uniform(-0.5, 0.5, (N, 2, 3))
-    tcp[..., 6] = 1.0
-    tcp_pose = arr(tcp, wp.transform, grad=True)
+    tcp_pose = random_tcp_poses(rng)
     prev_in = arr(rng.uniform(-0.5, 0.5, (N, 2, 3)), wp.vec3, grad=True)
     prev, vel, target = (wp.zeros((N, 2), dtype=wp.vec3, device=DEV, requires_grad=True) for _ in range(3))
 
@@ -293,11 +302,7 @@ def test_tcp_motion_gradient():
 @pytest.mark.parametrize("hide_partner_arm", [False, True])
 def test_observation_gradient(hide_partner_arm):
     rng = np.random.default_rng(9)
-    tcp = np.zeros((N, 2, 7), np.float32)
-    tcp[..., :3] = rng.uniform(-0.5, 0.5, (N, 2, 3))
-    quat = rng.normal(size=(N, 2, 4))
-    tcp[..., 3:] = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
-    tcp_pose = arr(tcp, wp.transform, grad=True)
+    tcp_pose = random_tcp_poses(rng, random_rotation=True)
     tcp_vel = arr(rng.normal(size=(N, 2, 3)), wp.vec3, grad=True)
     joint_q = arr(random_joint_q(rng), wp.float32, grad=True)
     goals = arr(rng.uniform(-0.5, 0.5, (N, K, 3)), wp.vec3, grad=True)
@@ -318,10 +323,7 @@ def test_observation_gradient(hide_partner_arm):
 
 def test_task_loss_gradient():
     rng = np.random.default_rng(11)
-    tcp = np.zeros((N, 2, 7), np.float32)
-    tcp[..., :3] = rng.uniform(-0.5, 0.5, (N, 2, 3))
-    tcp[..., 6] = 1.0
-    tcp_pose = arr(tcp, wp.transform, grad=True)
+    tcp_pose = random_tcp_poses(rng)
     tcp_goal = arr(rng.uniform(-0.5, 0.5, (N, 2, 3)), wp.vec3, grad=True)
     joint_q = arr(random_joint_q(rng), wp.float32, grad=True)
     object_goal = arr(rng.uniform(-0.5, 0.5, (N, K, 3)), wp.vec3, grad=True)
@@ -342,6 +344,7 @@ def test_task_loss_gradient():
     def huber(d):
         return 0.05 * (math.sqrt(1.0 + float(d @ d) / 0.05 ** 2) - 1.0)
 
+    tcp = tcp_pose.numpy()
     expected = sum(huber(tcp[0, a, :3] - tcp_goal.numpy()[0, a]) for a in range(2))
     expected += sum(0.5 * huber(q[OBJ_Q_START[0, k]:OBJ_Q_START[0, k] + 3] - object_goal.numpy()[0, k]) for k in (0, 2))
     assert loss.numpy()[0] == pytest.approx(expected, rel=1e-5)
