@@ -7,7 +7,7 @@ import torch
 
 from bimanual_newton import spaces
 from bimanual_newton.mirror import mirror_actions, mirror_tokens
-from train.networks import NetworkConfig, phasic_mask
+from train.networks import MaskedSelfAttention, NetworkConfig, TokenFeatures, phasic_mask
 from train.symmetry import build_networks
 
 SMALL = NetworkConfig(width=32, heads=2, layers=2, feedforward=64, head_hidden=32)
@@ -114,6 +114,38 @@ def test_phasic_mask_hides_handover_slots_until_local_done():
     tokens[1, 0, goal] = torch.tensor([-0.5, 0.01, 0.02])  # world 1: local block at its goal
     mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
     assert phasic_mask(tokens, mask, d).tolist() == [[1.0, 0.0, 0.0], [1.0, 1.0, 0.0]]
+
+
+def test_token_features_scale_positions_and_append_hand_and_goal_offsets():
+    """One slot written by hand: hands at (-0.3, 0.1, 0.2) and (0.3, 0, 0.25) moving at 0.5 m/s in x,
+    pads 0.04 / 0.08 apart, block at (-0.25, 0.05, 0.02), goal at (0.35, -0.05, 0.02); the action
+    columns of a critic token pass as they are."""
+    token = torch.tensor([-0.3, 0.1, 0.2, 0.5, 0.0, 0.0, 0.04, 0.3, 0.0, 0.25, 0.5, 0.0, 0.0, 0.08,
+                          -0.25, 0.05, 0.02, 0.0, 0.0, 0.0, 1.0, 0.35, -0.05, 0.02] + [0.7] * 8)
+    features = TokenFeatures(NetworkConfig(position_scale=10.0), extra=8)
+    out = features(token.view(1, 1, -1))[0, 0]
+    assert out.shape == (features.out_dim,) == (24 + 8 + 9,)
+    expected_prefix = [-3.0, 1.0, 2.0, 0.5, 0.0, 0.0, 0.4, 3.0, 0.0, 2.5, 0.5, 0.0, 0.0, 0.8,
+                       -2.5, 0.5, 0.2, 0.0, 0.0, 0.0, 1.0, 3.5, -0.5, 0.2] + [0.7] * 8
+    # block - hand 0 = (0.05, -0.05, -0.18), block - hand 1 = (-0.55, 0.05, -0.23), goal - block = (0.6, -0.1, 0)
+    expected_offsets = [0.5, -0.5, -1.8, -5.5, 0.5, -2.3, 6.0, -1.0, 0.0]
+    assert torch.allclose(out, torch.tensor(expected_prefix + expected_offsets), atol=1e-5)
+    plain = TokenFeatures(NetworkConfig(relative_features=False, position_scale=1.0), extra=8)
+    assert torch.equal(plain(token.view(1, 1, -1))[0, 0], token)
+
+
+@pytest.mark.parametrize("slots", [1, 3])
+def test_masked_attention_matches_torch_attention(slots):
+    """The CPU paths (by hand; a single slot short-cut) against torch's fused attention."""
+    torch.manual_seed(0)
+    attn = MaskedSelfAttention(16, 2)
+    x = torch.randn(6, slots, 16)
+    attend = torch.ones(6, slots, dtype=torch.bool)
+    attend[:3, 1:] = False
+    q, k, v = attn.qkv(x).view(6, slots, 3, 2, 8).permute(2, 0, 3, 1, 4)
+    y = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=attend[:, None, None, :])
+    expected = attn.out(y.transpose(1, 2).reshape(6, slots, 16))
+    assert torch.allclose(attn(x, attend), expected, atol=1e-6)
 
 
 def test_policy_sampling_traces_under_torch_compile():

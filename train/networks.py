@@ -39,6 +39,10 @@ class NetworkConfig:
     """Clamp of the actor's log standard deviation."""
     phasic: bool = False
     """Hide handover objects until the local ones are at their goals (Table I 'phasic' baseline)."""
+    relative_features: bool = True
+    """Append each slot's hand-to-object and object-to-goal vectors to its token (object-centric input)."""
+    position_scale: float = 10.0
+    """Positions and finger widths enter the networks in units of 1 / this metre (10: decimetres)."""
 
     def __post_init__(self):
         for name in ("width", "heads", "layers", "feedforward", "head_hidden"):
@@ -46,6 +50,8 @@ class NetworkConfig:
                 raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.width % self.heads:
             raise ValueError(f"NetworkConfig.width ({self.width}) must be a multiple of heads ({self.heads})")
+        if not self.position_scale > 0.0:
+            raise ValueError(f"NetworkConfig.position_scale must be > 0, got {self.position_scale}")
         lo, hi = self.log_std_range
         if not lo < hi:
             raise ValueError(f"NetworkConfig.log_std_range must be (low, high) with low < high, got {(lo, hi)}")
@@ -63,6 +69,37 @@ def phasic_mask(tokens: torch.Tensor, mask: torch.Tensor, success_distance: floa
     return mask * torch.where(handover & ~locals_done, 0.0, 1.0)
 
 
+class TokenFeatures(nn.Module):
+    """Tokens (N, K, 24 [+ extra]) -> network input: positions rescaled and, optionally, each slot's
+    hand-to-object (2 x 3) and object-to-goal (3) vectors appended; ``extra`` columns (the critic's
+    action) pass unchanged.
+
+    Why: the task turns on centimetre offsets (grasp, 5 cm success) between metre-scale positions; a
+    freshly initialised layer sees a 1 cm offset in metres as ~1e-3 and takes thousands of steps to
+    scale it up. A fixed function of the token, so the mirror structure (Eq. 3, 4) is untouched.
+    """
+
+    def __init__(self, config: NetworkConfig, extra: int = 0):
+        super().__init__()
+        self.relative = config.relative_features
+        s = config.position_scale
+        arm = [s] * 3 + [1.0] * 3 + [s]  # TCP position, TCP velocity (m/s), finger width
+        scale = arm * spaces.NUM_ARMS + [s] * 3 + [1.0] * 4 + [s] * 3 + [1.0] * extra
+        self.register_buffer("scale", torch.tensor(scale), persistent=False)
+        self.position_scale = s
+        self.out_dim = spaces.TOKEN_DIM + extra + (3 * spaces.NUM_ARMS + 3 if self.relative else 0)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        x = tokens * self.scale
+        if not self.relative:
+            return x
+        hands = tokens[..., spaces.TOKEN_ROBOT].unflatten(-1, (spaces.NUM_ARMS, spaces.ARM_STATE_DIM))[..., spaces.TCP_POS]
+        obj = tokens[..., spaces.TOKEN_OBJECT][..., spaces.OBJ_POS]
+        goal = tokens[..., spaces.TOKEN_GOAL]
+        rel = torch.cat(((obj.unsqueeze(-2) - hands).flatten(-2), goal - obj), -1)
+        return torch.cat((x, self.position_scale * rel), -1)
+
+
 class MaskedSelfAttention(nn.Module):
     """Multi-head self-attention whose keys are restricted to active slots."""
 
@@ -76,7 +113,9 @@ class MaskedSelfAttention(nn.Module):
         """x (N, K, W); attend (N, K) bool, True for keys that may be attended to."""
         n, k, w = x.shape
         q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        if x.device.type == "cpu":
+        if k == 1:
+            y = v  # softmax over one key (always attendable, see TokenEncoder) is 1
+        elif x.device.type == "cpu":
             # The same softmax(q k^T / sqrt(d)) v by hand: CPU's fused kernel costs far more at K <= 16.
             scores = (q @ key.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
             y = scores.masked_fill(~attend[:, None, None, :], float("-inf")).softmax(-1) @ v
@@ -109,7 +148,8 @@ class TokenEncoder(nn.Module):
         if config.phasic and success_distance is None:
             raise ValueError("NetworkConfig.phasic needs the task's success_distance")
         self.pool, self.phasic, self.success_distance = pool, config.phasic, success_distance
-        self.embed = nn.Sequential(nn.Linear(in_dim, config.width), nn.ReLU())
+        self.features = TokenFeatures(config, in_dim - spaces.TOKEN_DIM)
+        self.embed = nn.Sequential(nn.Linear(self.features.out_dim, config.width), nn.ReLU())
         self.blocks = nn.ModuleList(Block(config.width, config.heads, config.feedforward) for _ in range(config.layers))
         self.norm = nn.LayerNorm(config.width)
 
@@ -119,7 +159,7 @@ class TokenEncoder(nn.Module):
         active = mask > 0.5
         # A world with no active slot (never made by the env) attends everywhere instead of NaN.
         attend = active | ~active.any(-1, keepdim=True)
-        x = self.embed(tokens)
+        x = self.embed(self.features(tokens))
         for block in self.blocks:
             x = block(x, attend)
         x = self.norm(x)
