@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import json
 import os
-import time
 
 import pytest
 import torch
@@ -11,6 +11,7 @@ import torch
 from bimanual_newton import spaces
 from bimanual_newton.reward import compute_reward
 from kernels.task import END_REASONS
+from scenes.scene import SceneConfig
 from train.toy import ToyConfig, ToyEnv, scripted_actions
 
 
@@ -114,31 +115,36 @@ def test_scripted_solver_solves_the_toy_task(opposite):
     assert toy_success(lambda obs: scripted_actions(obs, config), config, worlds=256) >= 0.95
 
 
-@pytest.mark.skipif(os.environ.get("TRAIN_LEARNING_TEST") != "1", reason="3 + 3 minutes of CPU: set TRAIN_LEARNING_TEST=1")
+LEARNING_YAML = (
+    # Best measured on the toy (benchmarks/RESULTS.md, "Toy task, 7th session"): lr 2e-3, batch 512,
+    # 512 worlds, n-step 3, a small network; one object slot (K = 1: the attention short-cut).
+    "network: {width: 48, heads: 2, layers: 1, feedforward: 96, head_hidden: 48}\n"
+    "sac: {batch_size: 512, lr: 0.002, tau: 0.02, gamma: 0.95, initial_alpha: 0.05, n_step: 3}\n"
+    "replay: {capacity: 200000}\n"
+    "train: {num_envs: 512, warmup_steps: 100, updates_per_iteration: 2, log_every: 100, eval_every: 100}\n"
+    "toy: {scene: {max_objects: 1}}\n")
+
+
+@pytest.mark.skipif(os.environ.get("TRAIN_LEARNING_TEST") != "1", reason="~4 minutes of both CPU cores: set TRAIN_LEARNING_TEST=1")
 def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
-    from train.cli import build_configs, build_runner, parse_args
+    """1 block, handover goals in 0.8 of the episodes: 3 minutes of training each for object
+    relabelling and none, side by side (one core each), then the best evaluation's policy on 512
+    fresh worlds."""
+    import subprocess
+    import sys
+
     from train.policy import load_policy
 
     yaml = tmp_path / "toy.yaml"
-    # Best measured on the toy (benchmarks/RESULTS.md, "Toy task"): n-step 3, tau 0.02, gamma 0.95,
-    # initial alpha 0.05, 32 worlds, 100 random warm-up steps, one object slot (K = 1: half the
-    # update cost of K = 2). Still short of the target on the real toy geometry: the test stays opt-in.
-    yaml.write_text(
-        "network: {width: 64, heads: 2, layers: 1, feedforward: 128, head_hidden: 64}\n"
-        "sac: {batch_size: 128, lr: 0.001, tau: 0.02, gamma: 0.95, initial_alpha: 0.05, n_step: 3}\n"
-        "replay: {capacity: 200000}\n"
-        "train: {num_envs: 32, warmup_steps: 100, updates_per_iteration: 2, log_every: 400}\n"
-        "toy: {scene: {max_objects: 1}}\n")
-    results = {}
-    for mode in ("object", "none"):
-        args = parse_args(["--env", "toy", "--device", "cpu", "--max-minutes", "3",
-                           "--relabel", mode, "--log-dir", str(tmp_path / mode), "--config", str(yaml)])
-        runner = build_runner(build_configs(args))
-        start = time.process_time()
-        runner.run()
-        policy = load_policy(str(tmp_path / mode / "checkpoint.pt"))
-        results[mode] = toy_success(policy, runner.env.config)
-        print(mode, results[mode], "cpu s", time.process_time() - start)
+    yaml.write_text(LEARNING_YAML)
+    runs = {mode: subprocess.Popen([sys.executable, "-m", "train.sac", "--env", "toy", "--device", "cpu",
+                                    "--max-minutes", "3", "--relabel", mode, "--log-dir", str(tmp_path / mode),
+                                    "--config", str(yaml)], env={**os.environ, "OMP_NUM_THREADS": "1"})
+            for mode in ("object", "none")}
+    assert all(run.wait() == 0 for run in runs.values())
+    config = ToyConfig(scene=SceneConfig(max_objects=1), seed=11)
+    results = {mode: toy_success(load_policy(str(tmp_path / mode / "best.pt")), config, worlds=512) for mode in runs}
+    print(results)
     assert results["object"] >= 0.9, results
     assert results["object"] > results["none"] + 0.2, results
 
@@ -157,6 +163,12 @@ def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
     runner = build_runner(build_configs(args))
     scalars = runner.run()
     assert "eval/success" in scalars and ("eval/n1_h0" in scalars or "eval/n1_h1" in scalars)
+    # best.pt holds the better of the two evaluations (iterations 2 and 4), as logged.
+    logged = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
+    evals = [(d["eval/success"], d["env_steps"]) for d in logged if "eval/success" in d]
+    best = torch.load(tmp_path / "best.pt", weights_only=False)
+    assert len(evals) == 2 and best["best"]["success"] == pytest.approx(max(e for e, _ in evals))
+    assert best["counters"]["env_steps"] == max(evals, key=lambda e: e[0])[1]
     env = runner.env
     stats = env.episode_stats.clone()
     runner.agent.act = lambda tokens, mask, deterministic=False: scripted_actions(env._obs, env.config)
@@ -166,3 +178,34 @@ def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
     assert torch.equal(env.episode_stats, stats)
     # The replay cut its episodes at the evaluation's reset: the next step starts a new one.
     assert (runner.replay._t == 0).all()
+
+
+def test_best_checkpoint_keeps_the_best_evaluation_of_each_curriculum_stage(tmp_path):
+    """Runner.keep_best: a better evaluation replaces best.pt, a worse one does not, and once the
+    curricula moved on any evaluation replaces it (the task got harder); best.pt loads as a policy."""
+    from tests.toy_runs import tiny_toy_runner
+    from train.policy import load_policy
+
+    runner = tiny_toy_runner(tmp_path / "run", iterations=1)
+    os.makedirs(runner.train.log_dir)
+    first = next(runner.agent.policy.parameters())
+
+    def evaluation(successes: int, marker: float) -> bool:
+        with torch.no_grad():
+            first.fill_(marker)  # tells the saved networks apart
+        table = torch.zeros(3, 3, 2)
+        table[1, 1] = torch.tensor([successes, 10.0])
+        return runner.keep_best(table)
+
+    def saved() -> tuple[float, float]:
+        state = torch.load(tmp_path / "run" / "best.pt", weights_only=False)
+        return state["best"]["success"], float(next(iter(state["agent"]["policy"].values())).flatten()[0])
+
+    assert evaluation(5, 1.0) and saved() == (0.5, 1.0)
+    assert not evaluation(3, 2.0) and saved() == (0.5, 1.0)
+    assert not evaluation(5, 2.5) and saved() == (0.5, 1.0)  # a tie keeps the earlier policy
+    assert evaluation(7, 3.0) and saved() == (pytest.approx(0.7), 3.0)
+    runner.env.curriculum[1] = 0.9  # the opposite-goal curriculum advanced
+    assert evaluation(2, 4.0) and saved() == (pytest.approx(0.2), 4.0)
+    env = ToyEnv(4, config=runner.env.config)
+    assert load_policy(str(tmp_path / "run" / "best.pt"))(env.reset()).shape == (4, spaces.ACTION_DIM)

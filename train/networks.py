@@ -112,10 +112,10 @@ class MaskedSelfAttention(nn.Module):
     def forward(self, x: torch.Tensor, attend: torch.Tensor) -> torch.Tensor:
         """x (N, K, W); attend (N, K) bool, True for keys that may be attended to."""
         n, k, w = x.shape
+        if k == 1:  # softmax over one key (always attendable, see TokenEncoder) is 1: y = v
+            return self.out(F.linear(x, self.qkv.weight[2 * w :], self.qkv.bias[2 * w :]))
         q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        if k == 1:
-            y = v  # softmax over one key (always attendable, see TokenEncoder) is 1
-        elif x.device.type == "cpu":
+        if x.device.type == "cpu":
             # The same softmax(q k^T / sqrt(d)) v by hand: CPU's fused kernel costs far more at K <= 16.
             scores = (q @ key.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
             y = scores.masked_fill(~attend[:, None, None, :], float("-inf")).softmax(-1) @ v

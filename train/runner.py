@@ -27,6 +27,8 @@ from .replay import ReplayBuffer
 from .sac import SAC
 
 CHECKPOINT_NAME = "checkpoint.pt"
+BEST_NAME = "best.pt"
+"""The checkpoint of the best evaluation so far (see :meth:`Runner.keep_best`)."""
 METRICS_NAME = "metrics.jsonl"
 """Every logged scalar, one JSON object per log line (also without TensorBoard)."""
 
@@ -108,6 +110,8 @@ class Runner:
         self.first_losses: dict[str, float] | None = None
         self.eval_table: torch.Tensor | None = None
         """The last :meth:`evaluate` table, logged (then cleared) by :meth:`log`."""
+        self.best: dict | None = None
+        """{"success", "curriculum", "iteration"} of the evaluation saved as ``best.pt``."""
         self._stop = False
         self._writer = None
         self.phase_seconds: tuple[float, float] | None = None
@@ -177,6 +181,7 @@ class Runner:
                 if cfg.eval_every > 0 and self.iteration % cfg.eval_every == 0:
                     eval_start = time.perf_counter()
                     self.eval_table = self.evaluate()
+                    self.keep_best(self.eval_table)
                     obs = self.env.reset()
                     start += time.perf_counter() - eval_start  # evaluation is not training time
                     last_log += time.perf_counter() - eval_start
@@ -226,6 +231,19 @@ class Runner:
         for t, s in zip((env.episode_stats, env.curriculum_stats), saved):
             as_tensor(t).copy_(s)
         return self.distributed.sum_(table).cpu()
+
+    def keep_best(self, table: torch.Tensor) -> bool:
+        """Save ``best.pt`` when an evaluation beats the best one at the same curriculum values, or
+        the curricula moved on since (they only advance, so a later stage is the harder task).
+        Success on a fresh SAC run swings by several points between evaluations; this keeps the
+        policy a user wants rather than whichever the time limit happened to stop at."""
+        success = float(table[..., 0].sum() / table[..., 1].sum().clamp(min=1))
+        curriculum = as_tensor(self.env.curriculum).tolist()
+        if self.best is not None and self.best["curriculum"] == curriculum and success <= self.best["success"]:
+            return False
+        self.best = {"success": success, "curriculum": curriculum, "iteration": self.iteration}
+        self.save(os.path.join(self.train.log_dir, BEST_NAME))
+        return True
 
     def _sync_time(self) -> float:
         if self.device.type == "cuda":
@@ -328,6 +346,7 @@ class Runner:
             "rng": {"torch": torch.get_rng_state(), "cuda": cuda, "generator": self.generator.get_state()},
             "configs": {k: dataclasses.asdict(v) for k, v in self.configs.items()},
             "replay": "not saved: refilled after a resume",
+            "best": self.best,
         }
 
     def save(self, path: str | None = None) -> str:
@@ -345,6 +364,7 @@ class Runner:
         self.agent.load_state_dict(state["agent"])
         c = state["counters"]
         self.iteration, self.env_steps, self.train_seconds = c["iteration"], c["env_steps"], c["train_seconds"]
+        self.best = state.get("best")
         with torch.no_grad():
             as_tensor(self.env.curriculum).copy_(state["curriculum"])
             self.curriculum_stats.copy_(state["curriculum_stats"])

@@ -46,11 +46,14 @@ class ToyConfig:
     table_gap: float = 0.30
     opposite_goal_prob: float = 0.8
     """Chance that a block's goal lies on the other table (a handover)."""
-    hand_step: float = 0.1
-    """Hand displacement per step at action 1 [m]."""
-    grasp_box: tuple[float, float, float] = (0.1, 0.03, 0.04)
-    """A closed hand holds a free block whose centre is within this (|dx|, |dy|, |dz|) of it;
-    x is half the block length, so a block can be held by either end."""
+    hand_step: float = 0.2
+    """Hand displacement per step at action 1 [m]: the env's nominal (``ActionConfig.max_tcp_speed``
+    2 m/s x 0.1 s)."""
+    grasp_box: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    """A closed hand holds a free block whose centre is within this (|dx|, |dy|, |dz|) of it; x is
+    half the block length, so a block can be held by either end. Laxer than the Panda's fingers
+    (about (0.1, 0.03, 0.04)): with that box the learner needs far more than the few thousand
+    updates a CPU gives in minutes (RESULTS.md, toy)."""
     hand_noise: float = 0.05
     """Start hand position: above the table centre, 0.22 m up, +-this in x and y."""
     task: TaskConfig = field(default_factory=lambda: TaskConfig(steps_per_object=25, idle_steps=10))
