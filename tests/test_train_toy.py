@@ -1,4 +1,4 @@
-"""The toy env keeps the env's contract; the learner learns it (long test, opt-in)."""
+"""The toy env keeps the env's contract; the learner learns it (about 3.5 minutes of both cores)."""
 
 from __future__ import annotations
 
@@ -116,20 +116,22 @@ def test_scripted_solver_solves_the_toy_task(opposite):
 
 
 LEARNING_YAML = (
-    # Best measured on the toy (benchmarks/RESULTS.md, "Toy task, 7th session"): lr 2e-3, batch 512,
-    # 512 worlds, n-step 3, a small network; one object slot (K = 1: the attention short-cut).
+    # Best measured (benchmarks/RESULTS.md, "Toy task, 7th session"): lr 2e-3, gamma 0.9, tau 0.01,
+    # batch 512, 512 worlds, n-step 3, a small network; one object slot (K = 1: attention short-cut).
     "network: {width: 48, heads: 2, layers: 1, feedforward: 96, head_hidden: 48}\n"
-    "sac: {batch_size: 512, lr: 0.002, tau: 0.02, gamma: 0.95, initial_alpha: 0.05, n_step: 3}\n"
+    "sac: {batch_size: 512, lr: 0.002, tau: 0.01, gamma: 0.9, initial_alpha: 0.05, n_step: 3}\n"
     "replay: {capacity: 200000}\n"
     "train: {num_envs: 512, warmup_steps: 100, updates_per_iteration: 2, log_every: 100, eval_every: 100}\n"
     "toy: {scene: {max_objects: 1}}\n")
+LEARNING_ITERATIONS = 2400
+"""About 3 minutes of training per run on one core of the 2-core dev box (RESULTS.md); an iteration
+budget, not a clock, so a slower machine runs the same training."""
 
 
-@pytest.mark.skipif(os.environ.get("TRAIN_LEARNING_TEST") != "1", reason="~4 minutes of both CPU cores: set TRAIN_LEARNING_TEST=1")
 def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
-    """1 block, handover goals in 0.8 of the episodes: 3 minutes of training each for object
-    relabelling and none, side by side (one core each), then the best evaluation's policy on 512
-    fresh worlds."""
+    """1 block, handover goals in 0.8 of the episodes: object relabelling and none train side by
+    side (one core each) for the same iterations; the best evaluation's policy of each then runs on
+    512 fresh worlds. Object relabelling must solve the task, none must do clearly worse."""
     import subprocess
     import sys
 
@@ -138,13 +140,16 @@ def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
     yaml = tmp_path / "toy.yaml"
     yaml.write_text(LEARNING_YAML)
     runs = {mode: subprocess.Popen([sys.executable, "-m", "train.sac", "--env", "toy", "--device", "cpu",
-                                    "--max-minutes", "3", "--relabel", mode, "--log-dir", str(tmp_path / mode),
-                                    "--config", str(yaml)], env={**os.environ, "OMP_NUM_THREADS": "1"})
+                                    "--max-iterations", str(LEARNING_ITERATIONS), "--relabel", mode,
+                                    "--log-dir", str(tmp_path / mode), "--config", str(yaml)],
+                                   env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.DEVNULL)
             for mode in ("object", "none")}
     assert all(run.wait() == 0 for run in runs.values())
     config = ToyConfig(scene=SceneConfig(max_objects=1), seed=11)
     results = {mode: toy_success(load_policy(str(tmp_path / mode / "best.pt")), config, worlds=512) for mode in runs}
-    print(results)
+    seconds = {mode: torch.load(tmp_path / mode / "checkpoint.pt", weights_only=False)["counters"]["train_seconds"]
+               for mode in runs}
+    print("toy learning", results, "training seconds", seconds)
     assert results["object"] >= 0.9, results
     assert results["object"] > results["none"] + 0.2, results
 
