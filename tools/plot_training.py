@@ -17,6 +17,8 @@ import os
 
 import numpy as np
 
+SERIES_NAMES = {"success/all": "training (stochastic policy)", "eval/success": "evaluation (deterministic)"}
+
 PANELS = (
     ("success vs env steps", "steps", ("success/all", "eval/success")),
     ("success vs training minutes", "minutes", ("success/all", "eval/success")),
@@ -87,7 +89,7 @@ def plot_runs(log_dirs: list[str], labels: list[str], out: str) -> str:
                     continue
                 steps, values = scalars[tag]
                 x = steps if x_kind == "steps" else minutes_at(scalars, steps)
-                ax.plot(x, values, marker="." if len(x) < 30 else None, label=f"{label}: {tag.split('/')[-1]}")
+                ax.plot(x, values, marker="." if len(x) < 30 else None, label=f"{label}: {SERIES_NAMES.get(tag, tag.split('/')[-1])}")
         ax.set_title(title)
         ax.set_xlabel("env steps (all worlds)" if x_kind == "steps" else "training minutes")
         ax.grid(alpha=0.3)
