@@ -89,7 +89,8 @@ def plot_runs(log_dirs: list[str], labels: list[str], out: str) -> str:
                     continue
                 steps, values = scalars[tag]
                 x = steps if x_kind == "steps" else minutes_at(scalars, steps)
-                ax.plot(x, values, marker="." if len(x) < 30 else None, label=f"{label}: {SERIES_NAMES.get(tag, tag.split('/')[-1])}")
+                name = SERIES_NAMES.get(tag, tag.split("/")[-1])
+                ax.plot(x, values, marker="." if len(x) < 30 else None, label=f"{label}: {name}")
         ax.set_title(title)
         ax.set_xlabel("env steps (all worlds)" if x_kind == "steps" else "training minutes")
         ax.grid(alpha=0.3)

@@ -36,7 +36,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, help="seeds env episodes, network init and sampling (default 0)")
     p.add_argument("--max-minutes", type=float, help="training wall-clock limit (0: none)")
     p.add_argument("--max-iterations", type=int, help="iteration limit, counted over resumes (0: none)")
-    p.add_argument("--log-dir", help=f"metrics.jsonl, TensorBoard scalars, {CHECKPOINT_NAME} and {BEST_NAME} (the best evaluation's; default runs/sac)")
+    p.add_argument("--log-dir", help=f"metrics.jsonl, TensorBoard scalars, {CHECKPOINT_NAME} and {BEST_NAME} "
+                   "(the best evaluation's; default runs/sac)")
     p.add_argument("--resume", metavar="PATH", help="continue from a checkpoint (networks, optimisers, alpha, "
                    "curriculum, RNG, counters; the replay refills)")
     p.add_argument("--symmetry", choices=SYMMETRY_MODES, help="default both")

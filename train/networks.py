@@ -93,7 +93,8 @@ class TokenFeatures(nn.Module):
         x = tokens * self.scale
         if not self.relative:
             return x
-        hands = tokens[..., spaces.TOKEN_ROBOT].unflatten(-1, (spaces.NUM_ARMS, spaces.ARM_STATE_DIM))[..., spaces.TCP_POS]
+        robot = tokens[..., spaces.TOKEN_ROBOT].unflatten(-1, (spaces.NUM_ARMS, spaces.ARM_STATE_DIM))
+        hands = robot[..., spaces.TCP_POS]
         obj = tokens[..., spaces.TOKEN_OBJECT][..., spaces.OBJ_POS]
         goal = tokens[..., spaces.TOKEN_GOAL]
         rel = torch.cat(((obj.unsqueeze(-2) - hands).flatten(-2), goal - obj), -1)
