@@ -77,6 +77,11 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
 
 
+def overall_success(table: torch.Tensor) -> float:
+    """Successes over episodes of a (objects, handovers, [successes, episodes]) table (0 if empty)."""
+    return float(table[..., 0].sum() / table[..., 1].sum().clamp(min=1))
+
+
 def as_tensor(x) -> torch.Tensor:
     """A torch view of a Warp array (the sim env) or the tensor itself (the toy env)."""
     if isinstance(x, torch.Tensor):
@@ -237,7 +242,7 @@ class Runner:
         the curricula moved on since (they only advance, so a later stage is the harder task).
         Success on a fresh SAC run swings by several points between evaluations; this keeps the
         policy a user wants rather than whichever the time limit happened to stop at."""
-        success = float(table[..., 0].sum() / table[..., 1].sum().clamp(min=1))
+        success = overall_success(table)
         curriculum = as_tensor(self.env.curriculum).tolist()
         if self.best is not None and self.best["curriculum"] == curriculum and success <= self.best["success"]:
             return False
@@ -300,7 +305,7 @@ class Runner:
         evaluated = ""
         if self.eval_table is not None:
             table, self.eval_table = self.eval_table, None
-            scalars["eval/success"] = float(table[..., 0].sum() / table[..., 1].sum().clamp(min=1))
+            scalars["eval/success"] = overall_success(table)
             for n, h in (table[..., 1] > 0).nonzero().tolist():
                 scalars[f"eval/n{n}_h{h}"] = float(table[n, h, 0] / table[n, h, 1])
             evaluated = f" | eval {scalars['eval/success']:.3f}"
