@@ -14,6 +14,18 @@ mode=${1:-refactor}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
 quiet() { grep -v "^Module" | tee -a "$1"; }
 envb() { timeout 300 python -m tools.bench_env --device cuda --num-envs 4096 --steps 10 --repeats 3 "$@" 2>&1 | quiet "$OUT/bench_env.log" | grep -E "bench_env|Error|error|Traceback|^\|" ; }
+# Issue 11's runs, shared by the modes below. sac_speed TIMEOUT ARGS...: updates/s at batch 4096 (eager, bf16).
+sac_speed() { local t=$1; shift; timeout "$t" python -m benchmarks.sac_speed --device cuda "$@" --variants eager bf16 \
+  --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3; }
+# toy_at_scale TIMEOUT MINUTES LOG_EVERY LINES: the toy at 4096 worlds (object relabelling), with evaluations.
+toy_at_scale() { timeout "$1" python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes "$2" \
+  --eval-every 100 --log-every "$3" --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -"$4"
+  cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"; }
+# sim_training TIMEOUT MINUTES LINES [ARGS...]: the real env's training run at 4096 worlds into /tmp/sac (SAC_ARGS appended).
+sim_training() { local t=$1 minutes=$2 lines=$3; shift 3; timeout "$t" python -m train.sac --device cuda --num-envs 4096 \
+  --max-minutes "$minutes" --log-dir /tmp/sac --log-every 20 "$@" ${SAC_ARGS:-} 2>&1 | grep -v "^Module" \
+  | tee "$OUT/sac.log" | tail -"$lines"
+  cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"; }
 if [ "$mode" = "refactor" ]; then
   for round in 1 2; do
     echo "== round $round: before (pre-refactor tree, link collisions off by its default)"
@@ -59,33 +71,21 @@ if [ "$mode" = "core" ]; then
   # One call for the learner's must-shows when device time is short: the real env's training run
   # first (its first steps compile the solver; a later `sac` call resumes it), then update speed
   # (eager / bf16) and the toy at scale (object relabelling).
-  timeout ${SIM_TIMEOUT:-300} python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-3}" \
-    --log-dir /tmp/sac --log-every 20 ${SAC_ARGS:-} 2>&1 | grep -v "^Module" | tee "$OUT/sac.log" | tail -20
-  timeout 120 python -m benchmarks.sac_speed --device cuda --updates 100 --variants eager bf16 \
-    --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
-  timeout 150 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 2 --eval-every 100 \
-    --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -8
-  cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"; cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
+  sim_training ${SIM_TIMEOUT:-300} "${SAC_MINUTES:-3}" 20
+  sac_speed 120 --updates 100
+  toy_at_scale 150 2 100 8
 fi
 if [ "$mode" = "mini" ]; then
   # ~4 minutes: updates/s at batch 4096 (eager, bf16) and the toy at scale (no Warp compile needed).
-  timeout 100 python -m benchmarks.sac_speed --device cuda --updates 60 --warmup 10 --variants eager bf16 \
-    --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
-  timeout 110 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes ${TOY_MINUTES:-1.4} \
-    --eval-every 100 --log-every 50 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -6
-  cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
+  sac_speed 100 --updates 60 --warmup 10
+  toy_at_scale 110 ${TOY_MINUTES:-1.4} 50 6
 fi
 if [ "$mode" = "one" ]; then
   # Everything of issue 11 that fits one call of ~8 minutes (device time left for a single call):
   # updates/s at batch 4096 (eager, bf16), the toy at scale, then the sim's training run (compiles first).
-  timeout 110 python -m benchmarks.sac_speed --device cuda --updates 100 --variants eager bf16 \
-    --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -3
-  timeout 120 python -m train.sac --env toy --device cuda --num-envs 4096 --max-minutes 1.5 --eval-every 100 \
-    --log-every 100 --log-dir /tmp/toy_object 2>&1 | grep -v "^Module" | tee "$OUT/toy_object.log" | tail -6
-  cp /tmp/toy_object/metrics.jsonl "$OUT/toy_object_metrics.jsonl"
-  timeout ${SIM_TIMEOUT:-240} python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-3.3}" \
-    --log-dir /tmp/sac --log-every 20 ${SAC_ARGS:-} 2>&1 | grep -v "^Module" | tee "$OUT/sac.log" | tail -14
-  cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"
+  sac_speed 110 --updates 100
+  toy_at_scale 120 1.5 100 6
+  sim_training ${SIM_TIMEOUT:-240} "${SAC_MINUTES:-3.3}" 14
 fi
 if [ "$mode" = "diff" ]; then
   # Issue 12: gradient of a 16-step rollout at 1024 worlds, forward vs forward + backward.
@@ -96,7 +96,6 @@ if [ "$mode" = "sac" ]; then
   # Issue 11: training at 4096 envs; the progress line carries env steps/s, updates/s, success, curricula.
   # SAC_MINUTES (default 7) and SAC_ARGS pass through; resumes from /tmp/sac/checkpoint.pt when present.
   resume=""; [ -f /tmp/sac/checkpoint.pt ] && resume="--resume /tmp/sac/checkpoint.pt"
-  timeout 580 python -m train.sac --device cuda --num-envs 4096 --max-minutes "${SAC_MINUTES:-7}" --log-dir /tmp/sac \
-    --log-every 20 $resume ${SAC_ARGS:-} 2>&1 | grep -v "^Module" | tee "$OUT/sac.log" | tail -60
-  cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"; ls -la /tmp/sac
+  sim_training 580 "${SAC_MINUTES:-7}" 60 $resume
+  ls -la /tmp/sac
 fi
