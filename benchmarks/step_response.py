@@ -1,11 +1,15 @@
-"""TCP step response of the arms in free space: how far a full action moves the TCP per control step.
+"""TCP step response of the arms in free space: how far a full action moves the TCP per control step,
+against the kinematic ceiling of the joint speed limits.
 
 Three worlds, each moving both arms (mirror images) along one axis: x (across the gap), y (along the
-table), z (down), 3 control steps of full action then 5 of none. Prints the displacement along the
-axis per step and the largest joint speed over the datasheet limit seen at a step's end. Issue 10
-item 5 asks for >= 0.15 m per full-action step with <= 1 cm overshoot, joint speeds within limits.
+table), z (down), ``--full-steps`` control steps of full action then 5 of none. Prints the displacement
+along the axis per step, how far the TCP came back from its farthest point, the largest joint speed
+over the datasheet limit at any substep, and the ceiling: the fastest TCP speed along the axis, hand
+orientation held, with every joint within the IK's speed cap (minimum-norm joint rates, and the best
+use of the arm's redundancy when SciPy is installed), from a finite-difference Jacobian of the TCP.
+Issue 10 item 5 asks for >= 0.15 m per full-action step with <= 1 cm overshoot.
 
-    python -m benchmarks.step_response [--filter 1.0] [--kd-scale 0.35]
+    python -m benchmarks.step_response [--arm-drive step|ramp] [--filter 1.0] [--full-steps 2]
 """
 
 from __future__ import annotations
@@ -16,37 +20,104 @@ import numpy as np
 import torch
 
 
+def quat_matrix(q: np.ndarray) -> np.ndarray:
+    """3x3 rotation of a unit quaternion (x, y, z, w)."""
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def tcp_jacobian(env, world: int, arm: int) -> np.ndarray:
+    """(6, 7) Jacobian of arm ``arm``'s TCP (position, rotation vector) by central differences of the env's FK."""
+    q = env.sim.state_0.joint_q.numpy()
+    start = int(env.sim.scene.indices.arm_q_start.numpy()[world, arm])
+    h, J = 1e-4, np.zeros((6, 7))
+
+    def pose(qq):
+        env.sim.state_0.joint_q.assign(qq)
+        x = env.ik.forward().numpy()[world, arm].astype(float)
+        return x[:3], quat_matrix(x[3:])
+
+    for i in range(7):
+        plus, minus = q.copy(), q.copy()
+        plus[start + i] += h
+        minus[start + i] -= h
+        (p1, R1), (p0, R0) = pose(plus), pose(minus)
+        dR = R1 @ R0.T
+        J[:3, i] = (p1 - p0) / (2 * h)
+        J[3:, i] = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / (4 * h)
+    env.sim.state_0.joint_q.assign(q)
+    env.ik.forward()
+    return J
+
+
+def ceilings(J: np.ndarray, direction: np.ndarray, max_rate: np.ndarray) -> tuple[float, float | None]:
+    """(minimum-norm, best) TCP speed along ``direction`` with |joint rate| <= ``max_rate``; best needs SciPy."""
+    target = np.r_[direction, 0.0, 0.0, 0.0]
+    rates = np.linalg.pinv(J) @ target
+    min_norm = float(1.0 / np.max(np.abs(rates) / max_rate))
+    try:
+        from scipy.optimize import linprog
+    except ImportError:
+        return min_norm, None
+    res = linprog(c=np.r_[np.zeros(7), -1.0], A_eq=np.c_[J, -target], b_eq=np.zeros(6),
+                  bounds=[(-r, r) for r in max_rate] + [(0.0, None)])
+    return min_norm, float(res.x[-1]) if res.success else None
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--arm-drive", choices=("step", "ramp"), default=None, help="PandaConfig.arm_drive (default: its default)")
     parser.add_argument("--filter", type=float, default=None, help="ActionConfig.target_filter (default: the config's)")
-    parser.add_argument("--kd-scale", type=float, default=1.0, help="scale the arm joints' PD damping (what-if)")
+    parser.add_argument("--full-steps", type=int, default=2, help="full-action steps (a third one down reaches the table)")
     args = parser.parse_args(argv)
     import scenes.panda as panda
     from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
+    from scenes.scene import SceneConfig
 
-    panda.ARM_KD = tuple(v * args.kd_scale for v in panda.ARM_KD)  # read when the scene is built
+    pcfg = panda.PandaConfig() if args.arm_drive is None else panda.PandaConfig(arm_drive=args.arm_drive)
     action = ActionConfig() if args.filter is None else ActionConfig(target_filter=args.filter)
-    cfg = EnvConfig(task=TaskConfig(steps_per_object=1000, idle_steps=1000, start_pose="ready", start_in_hand_prob=0.0),
-                    action=action, curriculum=CurriculumConfig(mode="fixed", objects_initial=1.0, objects_final=1.0))
+    cfg = EnvConfig(scene=SceneConfig(panda=pcfg), action=action,
+                    task=TaskConfig(steps_per_object=1000, idle_steps=1000, start_pose="ready", start_in_hand_prob=0.0),
+                    curriculum=CurriculumConfig(mode="fixed", objects_initial=1.0, objects_final=1.0))
     env = make_env(3, device="cpu", config=cfg)
     env.reset()
-    axes = np.eye(3)[[0, 1, 2]] * np.array([[1.0], [1.0], [-1.0]])  # +x (towards the gap for arm 0), +y, -z
+    sim = env.sim
+    axes = np.eye(3) * np.array([[1.0], [1.0], [-1.0]])  # +x (towards the gap for arm 0), +y, -z
     mirror = np.array([-1.0, -1.0, 1.0])  # arm 1 moves as arm 0's mirror image
     limit = np.array(panda.JOINT_VELOCITY_LIMIT)
-    dofs = env.sim.scene.indices.arm_dof_start.numpy()[..., None] + np.arange(7)
-    path, speed = [env.ik.forward().numpy()[..., :3].copy()], 0.0
-    for i in range(8):
+    cap = sim.max_joint_step.numpy() / sim.config.control_dt  # the drive's speed cap (the IK's, for "step")
+    if pcfg.arm_drive == "step":
+        cap = env.ik.max_joint_step.numpy() / sim.config.control_dt
+    J = tcp_jacobian(env, 0, 0)
+    dofs = sim.scene.indices.arm_dof_start.numpy()[..., None] + np.arange(7)
+    peak = [0.0]
+    solver_step = sim.solver.step
+
+    def step_and_watch(state_in, state_out, *a, **k):
+        solver_step(state_in, state_out, *a, **k)
+        peak[0] = max(peak[0], float((np.abs(state_out.joint_qd.numpy()[dofs]) / limit).max()))
+
+    sim.solver.step = step_and_watch
+    path = [env.ik.forward().numpy()[..., :3].copy()]
+    for i in range(args.full_steps + 5):
         a = np.zeros((3, 2, 4), np.float32)
-        if i < 3:
+        if i < args.full_steps:
             a[:, 0, :3], a[:, 1, :3] = axes, axes * mirror
         env.step(torch.from_numpy(a.reshape(3, 8)))
         path.append(env.ik.forward().numpy()[..., :3].copy())
-        speed = max(speed, float((np.abs(env.sim.state_0.joint_qd.numpy()[dofs]) / limit).max()))
     path = np.array(path)
+    dt = sim.config.control_dt
+    print(f"arm drive {pcfg.arm_drive}, filter {cfg.action.target_filter}, joint speed cap / datasheet "
+          f"{float((cap / limit).max()):.2f}")
     for w, name in enumerate(("x", "y", "-z")):
         along = (path[:, w, 0] - path[0, w, 0]) @ axes[w]
-        print(f"{name:>2}: per step {np.round(np.diff(along), 3).tolist()}  overshoot {along.max() - along[-1]:.3f} m")
-    print(f"filter {cfg.action.target_filter}, kd x{args.kd_scale}: largest joint speed / limit at a step's end {speed:.2f}")
+        min_norm, best = ceilings(J, axes[w], cap)
+        best_text = "n/a (no SciPy)" if best is None else f"{best * dt:.3f}"
+        print(f"{name:>2}: per step {np.round(np.diff(along), 3).tolist()}  came back {along.max() - along[-1]:.3f} m  "
+              f"ceiling per step: min-norm {min_norm * dt:.3f}, best {best_text}")
+    print(f"largest joint speed / datasheet limit at any substep {peak[0]:.2f}")
 
 
 if __name__ == "__main__":

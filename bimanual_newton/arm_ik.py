@@ -14,18 +14,34 @@ from scenes.scene import NUM_ARMS
 from .sim import Simulation
 
 
+UNCAPPED_JOINT_STEP = 10.0
+"""The IK's joint step cap [rad] under the ramp arm drive: none in effect (joint limits still clip)."""
+
+
 @dataclass(frozen=True)
 class IKConfig:
     damping: float = 0.05
     """DLS damping lambda (paper's reference code: 0.05)."""
     iterations: int = 4
     """DLS steps per control step, each from the previous estimate."""
+    joint_speed_fraction: float | None = None
+    """Share of the datasheet joint speeds one control step's joint step may use; None: 1.0 with the
+    "step" arm drive, 0.85 with "ramp" (``PandaConfig.arm_drive``), whose joints overshoot the ramp
+    speed by up to ~15 % while accelerating from rest (peak 0.96 of the limits at 0.85)."""
 
     def __post_init__(self):
         if self.damping <= 0.0:
             raise ValueError(f"IKConfig.damping must be > 0, got {self.damping}")
         if not 1 <= self.iterations <= 32:
             raise ValueError(f"IKConfig.iterations must be in [1, 32], got {self.iterations}")
+        if self.joint_speed_fraction is not None and not 0.0 < self.joint_speed_fraction <= 1.0:
+            raise ValueError(f"IKConfig.joint_speed_fraction must be in (0, 1], got {self.joint_speed_fraction}")
+
+    def speed_fraction(self, arm_drive: str) -> float:
+        """``joint_speed_fraction`` or the arm drive's default."""
+        if self.joint_speed_fraction is not None:
+            return self.joint_speed_fraction
+        return 0.85 if arm_drive == "ramp" else 1.0
 
 
 @dataclass
@@ -36,17 +52,17 @@ class TcpKinematics:
     tcp_in_link7: wp.transform
     joint_lower: wp.array  # (7,) [rad]
     joint_upper: wp.array  # (7,) [rad]
-    max_joint_step: wp.array  # (7,) velocity limit x control period [rad]
+    max_joint_step: wp.array  # (7,) speed fraction x velocity limit x control period [rad]
 
     @classmethod
-    def build(cls, control_dt: float, device) -> TcpKinematics:
+    def build(cls, control_dt: float, device, speed_fraction: float = 1.0) -> TcpKinematics:
         return cls(
             dh=wp.array([wp.vec3(*row) for row in PANDA_DH], dtype=wp.vec3, device=device),
             tcp_in_link7=wp.transform(wp.vec3(0.0, 0.0, FLANGE_D + TCP_OFFSET),
                                       wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), HAND_YAW)),
             joint_lower=wp.array(JOINT_LOWER, dtype=wp.float32, device=device),
             joint_upper=wp.array(JOINT_UPPER, dtype=wp.float32, device=device),
-            max_joint_step=wp.array([v * control_dt for v in JOINT_VELOCITY_LIMIT], dtype=wp.float32, device=device),
+            max_joint_step=wp.array([speed_fraction * v * control_dt for v in JOINT_VELOCITY_LIMIT], dtype=wp.float32, device=device),
         )
 
 
@@ -57,9 +73,14 @@ class ArmIK:
         self.sim = sim
         self.config = config or IKConfig()
         dev = sim.device
-        k = TcpKinematics.build(sim.config.control_dt, dev)
+        drive = sim.scene.config.panda.arm_drive
+        k = TcpKinematics.build(sim.config.control_dt, dev, self.config.speed_fraction(drive))
         self.dh, self.tcp_in_link7 = k.dh, k.tcp_in_link7
         self.joint_lower, self.joint_upper, self.max_joint_step = k.joint_lower, k.joint_upper, k.max_joint_step
+        """``max_joint_step``: (7,) the IK's cap on a control step's joint step [rad]."""
+        if drive == "ramp":  # the drive's profile caps the joint speeds; the IK solves for the whole TCP step
+            sim.max_joint_step = k.max_joint_step
+            self.max_joint_step = wp.full(7, UNCAPPED_JOINT_STEP, dtype=wp.float32, device=dev)
         self.tcp_pose = wp.zeros((sim.num_worlds, NUM_ARMS), dtype=wp.transform, device=dev)
         """(N, 2) TCP pose of each arm, written by :meth:`forward`."""
 

@@ -112,8 +112,10 @@ def add_scene_args(p: argparse.ArgumentParser):
     """Scene switches (``SceneConfig``) the tools share."""
     p.add_argument("--link-collisions", choices=("on", "off"), default="on",
                    help="arm links 1-7 collide (PandaConfig.link_collisions); off: visual only, cheaper physics")
+    p.add_argument("--arm-drive", choices=("step", "ramp"), default=PandaConfig().arm_drive,
+                   help="how the arm joints follow the IK (PandaConfig.arm_drive)")
 
 
 def scene_config(args: argparse.Namespace) -> SceneConfig:
     """The ``SceneConfig`` of the parsed :func:`add_scene_args` options."""
-    return SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions == "on"))
+    return SceneConfig(panda=PandaConfig(link_collisions=args.link_collisions == "on", arm_drive=args.arm_drive))

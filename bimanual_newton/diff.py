@@ -61,7 +61,7 @@ import newton
 from kernels.actions import apply_actions, set_target_rotation
 from kernels.ik import tcp_ik_targets, tcp_poses
 from kernels.loss import accumulate_task_loss
-from scenes.panda import FINGER_TRAVEL
+from scenes.panda import FINGER_TRAVEL, PandaConfig
 from scenes.scene import Scene, SceneConfig, build_scene
 
 from .arm_ik import IKConfig, TcpKinematics, down_rotation_in_base
@@ -133,7 +133,8 @@ class DiffRollout:
         num_worlds: Worlds rolled out together (each its own actions, goals and loss).
         device: Warp device.
         config: Horizon, physics step and loss.
-        scene: Scene geometry (default: one block slot; blocks are kinematic here).
+        scene: Scene geometry (default: one block slot; blocks are kinematic here; the arms' drive must
+            be "step": Featherstone gets one joint target per control step).
         action: How actions become TCP targets (the env's ``ActionConfig``).
         ik: DLS settings (the env's ``IKConfig``).
     """
@@ -146,14 +147,18 @@ class DiffRollout:
         self.action = action or ActionConfig()
         self.ik = ik or IKConfig()
         self.num_worlds = n = num_worlds
-        self.scene: Scene = build_scene(n, scene or SceneConfig(max_objects=1), device, requires_grad=True)
+        scene = scene or SceneConfig(max_objects=1, panda=PandaConfig(arm_drive="step"))
+        if scene.panda.arm_drive != "step":
+            raise ValueError(f"DiffRollout steps the arms with one joint target per control step (no ramp): pass "
+                             f"SceneConfig(panda=PandaConfig(arm_drive='step')), got arm_drive {scene.panda.arm_drive!r}")
+        self.scene: Scene = build_scene(n, scene, device, requires_grad=True)
         self.model = model = self.scene.model
         self.device = model.device
         self._hold_blocks_and_open_fingers()
         self.solver = newton.solvers.SolverFeatherstone(model)
         if cfg.private_matrices and any(getattr(self.solver, m, None) is None for m in _SOLVER_MATRICES):
             raise RuntimeError(f"SolverFeatherstone has no {_SOLVER_MATRICES} buffers (Newton version?)")
-        self.kinematics = TcpKinematics.build(cfg.control_dt, self.device)
+        self.kinematics = TcpKinematics.build(cfg.control_dt, self.device, self.ik.speed_fraction(scene.panda.arm_drive))
         self.layout = table_layout(self.scene.config)
         self.table_gap = wp.full(n, self.scene.config.table_gap, dtype=wp.float32, device=self.device)
         self.tcp_target_rot = wp.zeros((n, 2), dtype=wp.quat, device=self.device)

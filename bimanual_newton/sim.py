@@ -16,7 +16,9 @@ import warp as wp
 
 import newton
 from kernels.diagnostics import accumulate_solver_health
+from kernels.drive import ARM_JOINTS, begin_arm_profile, follow_arm_profile
 from kernels.layout import TableLayout, apply_world_layout, hold_parked_objects
+from scenes.panda import ARM_PROFILE_ACCELERATION, ARM_PROFILE_RESYNC, JOINT_VELOCITY_LIMIT
 from scenes.scene import NUM_ARMS, Scene, SceneConfig
 
 
@@ -170,6 +172,16 @@ class Simulation:
         """(N, K) 1 for blocks in play; 0 parks the slot."""
         self.park_position = wp.array([cfg.park_position(s) for s in range(k)], dtype=wp.vec3, device=self.device)
         self._all_worlds = wp.ones(n, dtype=wp.int32, device=self.device)
+        self.ramp_drive = cfg.panda.arm_drive == "ramp"
+        """Arm joint targets follow a profile over the substeps (``kernels.drive``)."""
+        self.max_joint_step = wp.array([v * config.control_dt for v in JOINT_VELOCITY_LIMIT], dtype=wp.float32,
+                                       device=self.device)
+        """(7,) joint speed cap x control period [rad] of the ramp drive's profile (``ArmIK`` sets its own)."""
+        self.arm_line = wp.zeros((n, NUM_ARMS, ARM_JOINTS), dtype=wp.vec2, device=self.device)
+        """(N, 2, 7) this control step's joint-space line (start, end angle) of the ramp drive."""
+        self.arm_path = wp.zeros((n, NUM_ARMS), dtype=wp.vec4, device=self.device)
+        """(N, 2) the ramp drive's place on the line: s, ds/dt, top ds/dt, top d2s/dt2."""
+        self._arm_max_accel = wp.array(ARM_PROFILE_ACCELERATION, dtype=wp.float32, device=self.device)
         self._graph = None
         self.use_graph = config.use_cuda_graph and wp.get_device(self.device).is_cuda
         newton.eval_fk(model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0)
@@ -209,12 +221,30 @@ class Simulation:
     def simulate(self):
         """One control step of physics as plain launches (what the CUDA graph replays)."""
         self.hold_parked_objects()
-        for _ in range(self.config.substeps):
+        substeps = self.config.substeps
+        if self.ramp_drive:
+            self._begin_arm_profile()
+        for _ in range(substeps):
+            if self.ramp_drive:
+                self._follow_arm_profile()
             self.solver.step(self.state_0, self.state_1, self.control, None, self.config.dt, observables=self.observables)
             d = self.solver.mjw_data
             wp.launch(accumulate_solver_health, dim=self.num_worlds, inputs=[self.observables.overflow, d.nefc, d.nacon],
                       outputs=[self.overflow_seen, self.peak_rows, self.peak_contacts], device=self.device)
             self.state_0, self.state_1 = self.state_1, self.state_0
+
+    def _begin_arm_profile(self):
+        idx = self.scene.indices
+        wp.launch(begin_arm_profile, dim=(self.num_worlds, NUM_ARMS), device=self.device,
+                  inputs=[self.state_0.joint_q, self.state_0.joint_qd, self.control.joint_target_q, idx.arm_q_start,
+                          idx.arm_dof_start, self.max_joint_step, self._arm_max_accel, self.config.control_dt,
+                          ARM_PROFILE_RESYNC],
+                  outputs=[self.arm_line, self.arm_path])
+
+    def _follow_arm_profile(self):
+        idx, cfg = self.scene.indices, self.config
+        wp.launch(follow_arm_profile, dim=(self.num_worlds, NUM_ARMS), device=self.device,
+                  inputs=[self.arm_line, self.arm_path, idx.arm_q_start, idx.arm_dof_start, cfg.dt], outputs=[self.control.joint_target_q, self.control.joint_target_qd])
 
     def step(self):
         """Advance all worlds by one control step (``substeps`` physics steps)."""

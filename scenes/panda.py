@@ -68,9 +68,22 @@ LINK_INERTIALS = (
 HAND_MASS = 0.73
 FINGER_MASS = 0.015
 
-# Joint-space PD gains and rotor armature; stiff enough to track IK targets at 10 Hz.
-ARM_KE = (4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0)
-ARM_KD = (450.0, 450.0, 350.0, 350.0, 200.0, 200.0, 200.0)
+# Joint-space PD gains [N m/rad, N m s/rad] per arm drive (``PandaConfig.arm_drive``) and rotor armature.
+# "step": one position target per control step, stiff enough to track IK targets at 10 Hz; the damping
+# pulls towards zero speed, so the joints cover only ~60 % of each step. "ramp": the target ramps over
+# the substeps with the ramp speed as velocity target (no lag to make up), so softer gains suffice, and
+# they keep the 12 N m wrist drives out of saturation (stiffer ramp gains oscillated after a fast stop).
+ARM_GAINS = {
+    "step": ((4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0), (450.0, 450.0, 350.0, 350.0, 200.0, 200.0, 200.0)),
+    "ramp": ((1350.0, 1350.0, 1050.0, 1050.0, 600.0, 600.0, 600.0), (225.0, 225.0, 175.0, 175.0, 100.0, 100.0, 100.0)),
+}
+ARM_PROFILE_ACCELERATION = (10.0, 10.0, 10.0, 10.0, 20.0, 20.0, 20.0)
+"""Joint accelerations of the ramp drive's profile [rad/s^2] (``kernels.drive``), near the datasheet's
+(7.5-20). The soft ramp gains lag an accelerating command by ~I a / kp: at 30 / 60 the TCP overshot a
+stop by ~1 cm and the scripted expert's grasps hit the table."""
+ARM_PROFILE_RESYNC = 0.05
+"""The ramp drive re-plans from the measured angles when a joint is this far from its command [rad]."""
+ARM_ACTUATOR = {"step": newton.JointTargetMode.POSITION, "ramp": newton.JointTargetMode.POSITION_VELOCITY}
 ARM_ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.11, 0.11, 0.11)
 
 # Joint limits as MuJoCo's stiff default limit constraint (solref 0.01 s = 2 substeps, critically damped), raw
@@ -99,6 +112,16 @@ class PandaConfig:
     """Sliding friction of the finger pads."""
     pad_torsional_friction: float = 0.02
     """Torsional friction of the finger pads [m]; stops a grasped block from spinning."""
+    arm_drive: str = "step"
+    """How the arm joints follow the IK (issue 10 item 5; ``python -m benchmarks.step_response``).
+    "step": one joint target per control step, the IK's step capped at the datasheet joint speeds.
+    "ramp" (opt-in): the IK solves the whole TCP step and the joints run to it along a speed- and
+    acceleration-limited profile with a velocity target (``kernels.drive``). Full-action TCP steps
+    across the gap / along the table / down in the ready pose, first and second step:
+    step 0.056, 0.064 / 0.032, 0.040 / 0.053, 0.051 m; ramp 0.037, 0.100 / 0.015, 0.045 / 0.019,
+    0.059 m (slower from rest, 80-95 % of the joint-speed ceiling once moving). The ramp drive keeps
+    a command between control steps that is not part of Newton's state (mirrored or copied states
+    diverge slightly), and the differentiable rollout needs "step". Gains: ``ARM_GAINS``."""
     link_collisions: bool = True
     """Links 1-7 collide (capsules ``LINK_COLLIDERS``) with the other arm, the tables and the
     blocks; the hand and finger pads always do. Off: the links are visual only and the arms pass
@@ -109,6 +132,8 @@ class PandaConfig:
         for name in ("finger_ke", "finger_kd", "finger_armature", "finger_force_limit", "pad_friction"):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"PandaConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.arm_drive not in ARM_GAINS:
+            raise ValueError(f"PandaConfig.arm_drive must be one of {sorted(ARM_GAINS)}, got {self.arm_drive!r}")
         if self.pad_torsional_friction < 0.0:
             raise ValueError(f"PandaConfig.pad_torsional_friction must be >= 0, got {self.pad_torsional_friction}")
 
@@ -254,6 +279,7 @@ def add_panda(
 
     parent = link0
     arm_joints = []
+    arm_ke, arm_kd = ARM_GAINS[config.arm_drive]
     for i, ((a, d, alpha), (mass, com, inertia)) in enumerate(zip(PANDA_DH, LINK_INERTIALS)):
         link = builder.add_link(
             mass=mass, com=wp.vec3(*com), inertia=_inertia_matrix(*inertia), lock_inertia=True,
@@ -262,9 +288,9 @@ def add_panda(
         j = builder.add_joint_revolute(
             parent, link, parent_xform=_dh_parent_xform(a, d, alpha), axis=(0.0, 0.0, 1.0),
             limit_lower=JOINT_LOWER[i], limit_upper=JOINT_UPPER[i],
-            target_ke=ARM_KE[i], target_kd=ARM_KD[i], armature=ARM_ARMATURE[i],
+            target_ke=arm_ke[i], target_kd=arm_kd[i], armature=ARM_ARMATURE[i],
             effort_limit=JOINT_EFFORT_LIMIT[i], velocity_limit=JOINT_VELOCITY_LIMIT[i],
-            actuator_mode=newton.JointTargetMode.POSITION, target_q=joint_q[i],
+            actuator_mode=ARM_ACTUATOR[config.arm_drive], target_q=joint_q[i],
             label=f"{prefix}/joint{i + 1}", custom_attributes={"mujoco:jnt_actgravcomp": True, **HARD_LIMITS},
         )
         if config.link_collisions:

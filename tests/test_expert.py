@@ -16,6 +16,8 @@ import torch
 from bimanual_newton import make_env
 from bimanual_newton.env import Observation
 from bimanual_newton.expert import Phase, ScriptedExpert, long_axis
+from scenes.panda import PandaConfig
+from scenes.scene import SceneConfig
 from tools.demo import run_episodes, task_config
 
 NUM_WORLDS = 2
@@ -23,8 +25,9 @@ SEED = 0
 MAX_STEPS = 60
 
 
-def _env(task: str):
-    return make_env(NUM_WORLDS, "cpu", task_config(task, objects=1, gap=0.10, seed=SEED))
+def _env(task: str, arm_drive: str = "step"):
+    scene = SceneConfig(panda=PandaConfig(arm_drive=arm_drive))
+    return make_env(NUM_WORLDS, "cpu", task_config(task, objects=1, gap=0.10, seed=SEED, scene=scene))
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +69,10 @@ def test_expert_solves_one_block_local(local_env):
 
 def test_expert_solves_one_block_handover(handover_env):
     _check_solved(handover_env, handovers=1)
+
+
+def test_expert_solves_one_block_handover_with_the_ramp_arm_drive():
+    _check_solved(_env("handover", arm_drive="ramp"), handovers=1)
 
 
 @pytest.mark.parametrize("covered, first", [(True, 1), (False, 0)])

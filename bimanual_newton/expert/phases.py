@@ -65,8 +65,9 @@ class ExpertConfig:
     """The receiver waits this far above its grip point until the block is at the handover point."""
     lift_clearance: float = 0.03
     """The pick is done once the block is this far above its resting height (the carry goes on up)."""
-    min_tcp_height: float = 0.022
-    """Lowest TCP waypoint; the env truncates an episode when a TCP goes below ~0.017 m."""
+    min_tcp_height: float = 0.027
+    """Lowest TCP waypoint; the env truncates an episode when a TCP goes below ~0.017 m. 0.022 left the
+    ramp arm drive, which stops a descent ~7 mm low, no margin (16 local grasps: 0.88 vs 1.00 at 0.027)."""
     place_clearance: float = 0.005
     """A block set down on the table is released this far above its resting height."""
     retreat_height: float = 0.10
