@@ -27,7 +27,7 @@ class IKConfig:
     joint_speed_fraction: float | None = None
     """Share of the datasheet joint speeds one control step's joint step may use; None: 1.0 with the
     "step" arm drive, 0.85 with "ramp" (``PandaConfig.arm_drive``), whose joints overshoot the ramp
-    speed by up to ~15 % while accelerating from rest (peak 0.96 of the limits at 0.85)."""
+    speed by up to ~15 % while catching up (peak 0.88 of the limits at 0.85, ``benchmarks.step_response``)."""
 
     def __post_init__(self):
         if self.damping <= 0.0:

@@ -238,7 +238,7 @@ class Simulation:
         wp.launch(begin_arm_profile, dim=(self.num_worlds, NUM_ARMS), device=self.device,
                   inputs=[self.state_0.joint_q, self.state_0.joint_qd, self.control.joint_target_q, idx.arm_q_start,
                           idx.arm_dof_start, self.max_joint_step, self._arm_max_accel, self.config.control_dt,
-                          ARM_PROFILE_RESYNC],
+                          *ARM_PROFILE_RESYNC],
                   outputs=[self.arm_line, self.arm_path])
 
     def _follow_arm_profile(self):

@@ -30,6 +30,7 @@ def begin_arm_profile(
     max_accel: wp.array[wp.float32],  # (7,) [rad/s^2]
     control_dt: float,
     resync_angle: float,  # [rad]
+    resync_speed: float,  # [rad/s]
     # outputs (read first: last step's command)
     line: wp.array3d[wp.vec2],  # (N, 2, 7) start and end angle of each joint
     path: wp.array2d[wp.vec4],  # (N, 2) s, ds/dt, top ds/dt, top d2s/dt2
@@ -38,14 +39,15 @@ def begin_arm_profile(
     w, arm = wp.tid()
     q_start = arm_q_start[w, arm]
     qd_start = arm_dof_start[w, arm]
-    # Start where last step's command ended, at its speed, unless the arm is far from it (a reset, a
-    # blocked arm): re-planning from the measured state, which lags the command, would start faster
+    # Start where last step's command ended, at its speed, unless the arm is far from it in angle or
+    # speed (a reset, a blocked arm): re-planning from the measured state, which lags the command, would start faster
     # than the command was and overshoot the target.
     prev = path[w, arm]
     resync = bool(False)
     for j in range(ARM_JOINTS):
         ends = line[w, arm, j]
         resync = resync or wp.abs(ends[0] + prev[0] * (ends[1] - ends[0]) - joint_q[q_start + j]) > resync_angle
+        resync = resync or wp.abs(prev[1] * (ends[1] - ends[0]) - joint_qd[qd_start + j]) > resync_speed
     top_rate = float(1.0e9)
     top_accel = float(1.0e9)
     along = float(0.0)

@@ -81,8 +81,9 @@ ARM_PROFILE_ACCELERATION = (10.0, 10.0, 10.0, 10.0, 20.0, 20.0, 20.0)
 """Joint accelerations of the ramp drive's profile [rad/s^2] (``kernels.drive``), near the datasheet's
 (7.5-20). The soft ramp gains lag an accelerating command by ~I a / kp: at 30 / 60 the TCP overshot a
 stop by ~1 cm and the scripted expert's grasps hit the table."""
-ARM_PROFILE_RESYNC = 0.05
-"""The ramp drive re-plans from the measured angles when a joint is this far from its command [rad]."""
+ARM_PROFILE_RESYNC = (0.05, 1.0)
+"""The ramp drive re-plans from the measured state when a joint is this far from its command in angle
+[rad] or speed [rad/s] (after a reset, or an arm held up by contact); it tracks within ~0.01 / 0.3."""
 ARM_ACTUATOR = {"step": newton.JointTargetMode.POSITION, "ramp": newton.JointTargetMode.POSITION_VELOCITY}
 ARM_ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.11, 0.11, 0.11)
 

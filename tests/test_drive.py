@@ -23,7 +23,7 @@ def run_profile(dq: np.ndarray, max_speed: np.ndarray, max_accel: np.ndarray, su
     target_qd = arr(np.zeros(ARM_JOINTS))
     wp.launch(begin_arm_profile, dim=(1, 1), device="cpu",
               inputs=[arr(np.zeros(ARM_JOINTS)), arr(np.zeros(ARM_JOINTS) if qd0 is None else qd0), target_q, starts,
-                      starts, arr(max_speed * CONTROL_DT), arr(max_accel), CONTROL_DT, resync], outputs=[line, path])
+                      starts, arr(max_speed * CONTROL_DT), arr(max_accel), CONTROL_DT, resync, 1.0e3 if resync > 0 else -1.0], outputs=[line, path])
     q, qd = [], []
     for _ in range(substeps):
         wp.launch(follow_arm_profile, dim=(1, 1), device="cpu", inputs=[line, path, starts, starts, DT],
