@@ -7,7 +7,8 @@
 #             both with link collisions off (the old default), then this tree with them on, and the
 #             bare physics with and without link collisions.
 #   experts:  the scripted expert over 4096 episodes with link collisions on: 1 block local, 1 block
-#             handover at 0.30 m, 2 / 4 / 8 blocks mixed (side by side: only success rates count).
+#             handover at 0.30 m, 2 / 4 / 8 blocks mixed (side by side: only success rates count);
+#             EXPERT_ARGS pass through (e.g. EXPERT_ARGS="--arm-drive ramp").
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 mode=${1:-refactor}
@@ -42,7 +43,7 @@ if [ "$mode" = "refactor" ]; then
   done
 fi
 if [ "$mode" = "experts" ]; then
-  run() { name=$1; shift; timeout 520 python -m tools.demo --device cuda --num-envs 4096 --quiet "$@" > "$OUT/demo_$name.log" 2>&1; }
+  run() { name=$1; shift; timeout 520 python -m tools.demo --device cuda --num-envs 4096 --quiet "$@" ${EXPERT_ARGS:-} > "$OUT/demo_$name.log" 2>&1; }
   run local1 --task local --objects 1 --gap 0.10 &
   run handover1 --task handover --objects 1 --gap 0.30 &
   run mixed2 --task mixed --objects 2 &
