@@ -121,8 +121,8 @@ class PandaConfig:
     across the gap / along the table / down in the ready pose, first and second step:
     step 0.056, 0.064 / 0.032, 0.040 / 0.053, 0.051 m; ramp 0.037, 0.100 / 0.015, 0.045 / 0.019,
     0.059 m (slower from rest, 80-95 % of the joint-speed ceiling once moving). The ramp drive keeps
-    a command between control steps that is not part of Newton's state (mirrored or copied states
-    diverge slightly), and the differentiable rollout needs "step". Gains: ``ARM_GAINS``."""
+    a command between control steps outside Newton's state (``Simulation.arm_line``, ``arm_path``:
+    copy them with a world's state), and the differentiable rollout needs "step". Gains: ``ARM_GAINS``."""
     link_collisions: bool = True
     """Links 1-7 collide (capsules ``LINK_COLLIDERS``) with the other arm, the tables and the
     blocks; the hand and finger pads always do. Off: the links are visual only and the arms pass

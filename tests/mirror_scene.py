@@ -12,7 +12,8 @@ with the arms swapped:
   the base offset is in each arm's own frame), and the arms are identical, so a whole arm maps
   rigidly onto the other one with the **same** joint coordinates and velocities (fingers
   included, left finger onto left finger). Joint coordinates, velocities, joint targets
-  and base offsets are swapped between the arms, unchanged; the table gap is kept.
+  and base offsets are swapped between the arms, unchanged; the table gap is kept. So is the ramp
+  arm drive's command (``Simulation.arm_line``, ``arm_path``: joint coordinates and a path parameter).
 - blocks in play keep their slot: position ``(x, y, z) -> (-x, -y, z)``, orientation
   ``q -> q_z180 * q``. Newton's free-joint ``joint_qd`` is ``(v_com, omega)``, both in the
   joint's parent frame (``newton/_src/sim/articulation.py``, ``eval_joint_child_state`` and
@@ -90,6 +91,8 @@ class WorldState:
     actions: np.ndarray  # (8,) last actions
     counters: dict  # per-world scalars, copied unchanged (see COUNTERS)
     warmstart: np.ndarray  # (nv,) solver qacc_warmstart, in this world's Newton dof order
+    arm_line: np.ndarray  # (2, 7, 2) the ramp arm drive's command line (kernels.drive), joint coordinates
+    arm_path: np.ndarray  # (2, 4) the ramp arm drive's place on it
 
 
 COUNTERS = ("num_objects", "num_handovers", "episode_step", "success_steps", "idle_count",
@@ -133,6 +136,7 @@ def read_world_state(env, w: int) -> WorldState:
         actions=env.episode.actions.numpy()[w].copy(),
         counters={name: env_array(env, name).numpy()[w].copy() for name in COUNTERS},
         warmstart=warmstart,
+        arm_line=sim.arm_line.numpy()[w].copy(), arm_path=sim.arm_path.numpy()[w].copy(),
     )
 
 
@@ -183,6 +187,7 @@ def mirror_world_state(s: WorldState, arm_dof_start: np.ndarray, object_dof_star
         tcp_target=half_turn(s.tcp_target[swap]), tcp_target_rot=half_turn_quat(s.tcp_target_rot[swap]),
         tcp_prev=half_turn(s.tcp_prev[swap]), tcp_vel=half_turn(s.tcp_vel[swap]),
         actions=a.reshape(-1), counters={k: v.copy() for k, v in s.counters.items()}, warmstart=ws,
+        arm_line=s.arm_line[swap].copy(), arm_path=s.arm_path[swap].copy(),
     )
 
 
@@ -216,6 +221,8 @@ def write_world_state(env, w: int, s: WorldState):
     _assign_rows(sim.base_offset, w, s.base_offset)
     _assign_rows(sim.table_gap, w, s.table_gap)
     _assign_rows(sim.object_active, w, s.object_active)
+    _assign_rows(sim.arm_line, w, s.arm_line)
+    _assign_rows(sim.arm_path, w, s.arm_path)
     for name in ("goals", "last_object_pos", "object_table", "goal_table", "tcp_target", "tcp_target_rot",
                  "tcp_prev", "tcp_vel", "actions"):
         _assign_rows(env_array(env, name), w, getattr(s, name))

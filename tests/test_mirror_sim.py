@@ -27,6 +27,8 @@ import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.mirror import mirror_actions, mirror_observation
+from scenes.panda import PandaConfig
+from scenes.scene import SceneConfig
 from .mirror_scene import (
     half_turn, half_turn_quat, local_dof_starts, mirror_world, mirror_world_state, read_world_state,
     world_state_difference, write_world_state,
@@ -40,18 +42,18 @@ TIMELINE = ((8, "above"), (12, "descend"), (15, "close"), (STEPS, "lift"))
 """Scripted grasp: phase by control step (until the step given)."""
 
 
-def config(seed: int = 0) -> EnvConfig:
+def config(seed: int = 0, arm_drive: str = "step") -> EnvConfig:
     # Two blocks, and episodes that cannot end within the test (no auto-reset).
     return EnvConfig(
-        seed=seed,
+        seed=seed, scene=SceneConfig(panda=PandaConfig(arm_drive=arm_drive)),
         curriculum=CurriculumConfig(mode="fixed", objects_initial=2.0, objects_final=2.0),
         task=TaskConfig(steps_per_object=1000, idle_steps=1000, steps_after_success=1000),
     )
 
 
-@pytest.fixture(scope="module")
-def env():
-    return make_env(2, device="cpu", config=config())
+@pytest.fixture(scope="module", params=["step", "ramp"])
+def env(request):
+    return make_env(2, device="cpu", config=config(arm_drive=request.param))
 
 
 def obs_dict(obs) -> dict[str, torch.Tensor]:
@@ -92,10 +94,12 @@ def assert_within_bounds(dev: dict[str, float], where: str):
         assert dev[key] <= tol, f"{where}: {key} deviates by {dev[key]:.2e} > {tol}"
 
 
-def grasp_actions(obs: dict[str, torch.Tensor], step: int, world: int = 0) -> torch.Tensor:
+def grasp_actions(obs: dict[str, torch.Tensor], step: int, world: int = 0, gain: float = 1.5) -> torch.Tensor:
     """(8,) scripted actions: each arm goes for the first block on its own table, closes, lifts.
 
-    A proportional TCP controller (full action = 0.2 m); arms without a block sway.
+    A proportional TCP controller (full action = 0.2 m); arms without a block sway. The gain leads
+    the step arm drive's target past the waypoint (it covers ~60 % of a step); the ramp drive reaches
+    its target, so it needs 1.0 (:func:`controller_gain`).
     """
     phase = next(name for end, name in TIMELINE if step < end)
     robot, objects, mask = obs["robot"][world], obs["objects"][world], obs["object_mask"][world]
@@ -111,9 +115,13 @@ def grasp_actions(obs: dict[str, torch.Tensor], step: int, world: int = 0) -> to
             target, finger = block + torch.tensor([0.0, 0.0, lift]), (-1.0 if phase in ("close", "lift") else 1.0)
         else:
             target, finger = tcp + torch.tensor([0.05 * math.sin(step), 0.05, 0.0]), 0.0
-        a[4 * arm: 4 * arm + 3] = ((target - tcp) / 0.2 * 1.5).clamp(-1.0, 1.0)
+        a[4 * arm: 4 * arm + 3] = ((target - tcp) / 0.2 * gain).clamp(-1.0, 1.0)
         a[4 * arm + 3] = finger
     return a
+
+
+def controller_gain(env) -> float:
+    return 1.0 if env.config.scene.panda.arm_drive == "ramp" else 1.5
 
 
 def run_mirrored(env, obs: dict[str, torch.Tensor], first_step: int, last_step: int, gen: torch.Generator):
@@ -123,7 +131,7 @@ def run_mirrored(env, obs: dict[str, torch.Tensor], first_step: int, last_step: 
     """
     rows = []
     for step in range(first_step, last_step):
-        a = grasp_actions(obs, step) + 0.05 * torch.randn(8, generator=gen)
+        a = grasp_actions(obs, step, gain=controller_gain(env)) + 0.05 * torch.randn(8, generator=gen)
         out, reward, terminated, truncated, info = env.step(torch.stack((a, mirror_actions(a))))
         obs = obs_dict(out)
         dev = mirror_deviation(obs)
@@ -250,7 +258,7 @@ def test_dynamics_are_equivariant_from_mid_episode(env):
     gen = torch.Generator().manual_seed(2)
     obs = obs_dict(views)
     for step in range(16):
-        a = grasp_actions(obs, step) + 0.05 * torch.randn(8, generator=gen)
+        a = grasp_actions(obs, step, gain=controller_gain(env)) + 0.05 * torch.randn(8, generator=gen)
         obs = obs_dict(env.step(torch.stack((a, a)))[0])
     mirror_world(env, 0, 1)
     _, rows = run_mirrored(env, obs_dict(views), 16, STEPS, gen)
@@ -266,7 +274,7 @@ def test_copy_is_exact(env):
     gen = torch.Generator().manual_seed(1)
     obs = obs_dict(views)
     for step in range(16):
-        a = grasp_actions(obs, step) + 0.05 * torch.randn(8, generator=gen)
+        a = grasp_actions(obs, step, gain=controller_gain(env)) + 0.05 * torch.randn(8, generator=gen)
         obs = obs_dict(env.step(torch.stack((a, a)))[0])
         for key, value in obs.items():
             assert torch.equal(value[0], value[1]), f"step {step}: {key} differs in an exact copy"
