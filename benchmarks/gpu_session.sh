@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [refactor|experts|sacspeed|toy|core|one|mini|diff|sac]
+# Usage: bash benchmarks/gpu_session.sh [refactor|experts|experts_quick|sacspeed|toy|core|one|mini|diff|sac]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -51,6 +51,16 @@ if [ "$mode" = "experts" ]; then
   wait
   run mixed8 --task mixed --objects 8
   for n in local1 handover1 mixed2 mixed4 mixed8; do echo "== demo $n"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
+fi
+if [ "$mode" = "experts_quick" ]; then
+  # ~4 minutes with the first compile: 1 block local, 1 block handover at 0.30 m and 8 blocks mixed,
+  # side by side (link collisions on; EXPERT_ARGS pass through).
+  run() { name=$1; shift; timeout 300 python -m tools.demo --device cuda --num-envs 4096 --quiet "$@" ${EXPERT_ARGS:-} > "$OUT/demo_$name.log" 2>&1; }
+  run local1 --task local --objects 1 --gap 0.10 &
+  run handover1 --task handover --objects 1 --gap 0.30 &
+  run mixed8 --task mixed --objects 8 &
+  wait
+  for n in local1 handover1 mixed8; do echo "== demo $n"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
 fi
 if [ "$mode" = "sacspeed" ]; then
   # Issue 11 item 7: learner updates/s at batch 4096 per speed option (toy-filled replay, 8 tokens).
