@@ -68,16 +68,24 @@ def solve_ik(p: np.ndarray, R: np.ndarray, q0: np.ndarray, iterations: int = 200
     return q, float(np.linalg.norm(tcp_pose(q)[:3, 3] - p))
 
 
-def ceiling(J: np.ndarray, direction: np.ndarray, max_rate: np.ndarray) -> float:
-    """Largest TCP speed along ``direction``, orientation held, |joint rates| <= ``max_rate`` [m/s]."""
+def ceilings(J: np.ndarray, direction: np.ndarray, max_rate: np.ndarray) -> tuple[float, float | None]:
+    """Largest TCP speed along ``direction``, orientation held, |joint rates| <= ``max_rate`` [m/s]:
+    (with the minimum-norm joint rates, with the best use of the redundancy; None without SciPy)."""
     target = np.r_[direction, 0.0, 0.0, 0.0]
+    min_norm = float(1.0 / np.max(np.abs(np.linalg.pinv(J) @ target) / max_rate))
     try:
         from scipy.optimize import linprog
-    except ImportError:  # minimum-norm rates: a lower bound of the optimum (within 3 % here)
-        return float(1.0 / np.max(np.abs(np.linalg.pinv(J) @ target) / max_rate))
+    except ImportError:
+        return min_norm, None
     res = linprog(c=np.r_[np.zeros(7), -1.0], A_eq=np.c_[J, -target], b_eq=np.zeros(6),
                   bounds=[(-r, r) for r in max_rate] + [(0.0, None)])
-    return float(res.x[-1]) if res.success else float("nan")
+    return min_norm, float(res.x[-1]) if res.success else float("nan")
+
+
+def ceiling(J: np.ndarray, direction: np.ndarray, max_rate: np.ndarray) -> float:
+    """The best of :func:`ceilings`, or without SciPy the minimum-norm one (a lower bound, within 3 % here)."""
+    min_norm, best = ceilings(J, direction, max_rate)
+    return min_norm if best is None else best
 
 
 def main(argv=None):

@@ -42,25 +42,28 @@ if [ "$mode" = "refactor" ]; then
       --out "$OUT/sim.jsonl" 2>&1 | quiet "$OUT/bench_sim.log" | grep -E "bench_sim|Error|Traceback"
   done
 fi
+# expert TIMEOUT NAME ARGS...: the scripted expert over 4096 episodes into $OUT/demo_NAME.log (EXPERT_ARGS appended);
+# expert_report NAME...: the summary lines of those logs.
+expert() { local t=$1 name=$2; shift 2; timeout "$t" python -m tools.demo --device cuda --num-envs 4096 --quiet "$@" \
+  ${EXPERT_ARGS:-} > "$OUT/demo_$name.log" 2>&1; }
+expert_report() { for n in "$@"; do echo "== demo $n"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done; }
 if [ "$mode" = "experts" ]; then
-  run() { name=$1; shift; timeout 520 python -m tools.demo --device cuda --num-envs 4096 --quiet "$@" ${EXPERT_ARGS:-} > "$OUT/demo_$name.log" 2>&1; }
-  run local1 --task local --objects 1 --gap 0.10 &
-  run handover1 --task handover --objects 1 --gap 0.30 &
-  run mixed2 --task mixed --objects 2 &
-  run mixed4 --task mixed --objects 4 &
+  expert 520 local1 --task local --objects 1 --gap 0.10 &
+  expert 520 handover1 --task handover --objects 1 --gap 0.30 &
+  expert 520 mixed2 --task mixed --objects 2 &
+  expert 520 mixed4 --task mixed --objects 4 &
   wait
-  run mixed8 --task mixed --objects 8
-  for n in local1 handover1 mixed2 mixed4 mixed8; do echo "== demo $n"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
+  expert 520 mixed8 --task mixed --objects 8
+  expert_report local1 handover1 mixed2 mixed4 mixed8
 fi
 if [ "$mode" = "experts_quick" ]; then
   # ~4 minutes with the first compile: 1 block local, 1 block handover at 0.30 m and 8 blocks mixed,
   # side by side (link collisions on; EXPERT_ARGS pass through).
-  run() { name=$1; shift; timeout 300 python -m tools.demo --device cuda --num-envs 4096 --quiet "$@" ${EXPERT_ARGS:-} > "$OUT/demo_$name.log" 2>&1; }
-  run local1 --task local --objects 1 --gap 0.10 &
-  run handover1 --task handover --objects 1 --gap 0.30 &
-  run mixed8 --task mixed --objects 8 &
+  expert 300 local1 --task local --objects 1 --gap 0.10 &
+  expert 300 handover1 --task handover --objects 1 --gap 0.30 &
+  expert 300 mixed8 --task mixed --objects 8 &
   wait
-  for n in local1 handover1 mixed8; do echo "== demo $n"; grep -v "^Module" "$OUT/demo_$n.log" | tail -4; done
+  expert_report local1 handover1 mixed8
 fi
 if [ "$mode" = "sacspeed" ]; then
   # Issue 11 item 7: learner updates/s at batch 4096 per speed option (toy-filled replay, 8 tokens).

@@ -18,14 +18,9 @@ import argparse
 
 import numpy as np
 import torch
+import warp as wp
 
-
-def quat_matrix(q: np.ndarray) -> np.ndarray:
-    """3x3 rotation of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+from benchmarks.arm_speed_ceiling import ceilings
 
 
 def tcp_jacobian(env, world: int, arm: int) -> np.ndarray:
@@ -37,7 +32,7 @@ def tcp_jacobian(env, world: int, arm: int) -> np.ndarray:
     def pose(qq):
         env.sim.state_0.joint_q.assign(qq)
         x = env.ik.forward().numpy()[world, arm].astype(float)
-        return x[:3], quat_matrix(x[3:])
+        return x[:3], np.array(wp.quat_to_matrix(wp.quat(*x[3:]))).reshape(3, 3)
 
     for i in range(7):
         plus, minus = q.copy(), q.copy()
@@ -50,20 +45,6 @@ def tcp_jacobian(env, world: int, arm: int) -> np.ndarray:
     env.sim.state_0.joint_q.assign(q)
     env.ik.forward()
     return J
-
-
-def ceilings(J: np.ndarray, direction: np.ndarray, max_rate: np.ndarray) -> tuple[float, float | None]:
-    """(minimum-norm, best) TCP speed along ``direction`` with |joint rate| <= ``max_rate``; best needs SciPy."""
-    target = np.r_[direction, 0.0, 0.0, 0.0]
-    rates = np.linalg.pinv(J) @ target
-    min_norm = float(1.0 / np.max(np.abs(rates) / max_rate))
-    try:
-        from scipy.optimize import linprog
-    except ImportError:
-        return min_norm, None
-    res = linprog(c=np.r_[np.zeros(7), -1.0], A_eq=np.c_[J, -target], b_eq=np.zeros(6),
-                  bounds=[(-r, r) for r in max_rate] + [(0.0, None)])
-    return min_norm, float(res.x[-1]) if res.success else None
 
 
 def main(argv=None):
@@ -87,9 +68,8 @@ def main(argv=None):
     axes = np.eye(3) * np.array([[1.0], [1.0], [-1.0]])  # +x (towards the gap for arm 0), +y, -z
     mirror = np.array([-1.0, -1.0, 1.0])  # arm 1 moves as arm 0's mirror image
     limit = np.array(panda.JOINT_VELOCITY_LIMIT)
-    cap = sim.max_joint_step.numpy() / sim.config.control_dt  # the drive's speed cap (the IK's, for "step")
-    if pcfg.arm_drive == "step":
-        cap = env.ik.max_joint_step.numpy() / sim.config.control_dt
+    capped = env.ik.max_joint_step if pcfg.arm_drive == "step" else sim.max_joint_step  # the IK's or the profile's
+    cap = capped.numpy() / sim.config.control_dt  # joint speed cap [rad/s]
     J = tcp_jacobian(env, 0, 0)
     dofs = sim.scene.indices.arm_dof_start.numpy()[..., None] + np.arange(7)
     peak = [0.0]

@@ -221,10 +221,9 @@ class Simulation:
     def simulate(self):
         """One control step of physics as plain launches (what the CUDA graph replays)."""
         self.hold_parked_objects()
-        substeps = self.config.substeps
         if self.ramp_drive:
             self._begin_arm_profile()
-        for _ in range(substeps):
+        for _ in range(self.config.substeps):
             if self.ramp_drive:
                 self._follow_arm_profile()
             self.solver.step(self.state_0, self.state_1, self.control, None, self.config.dt, observables=self.observables)
@@ -244,7 +243,8 @@ class Simulation:
     def _follow_arm_profile(self):
         idx, cfg = self.scene.indices, self.config
         wp.launch(follow_arm_profile, dim=(self.num_worlds, NUM_ARMS), device=self.device,
-                  inputs=[self.arm_line, self.arm_path, idx.arm_q_start, idx.arm_dof_start, cfg.dt], outputs=[self.control.joint_target_q, self.control.joint_target_qd])
+                  inputs=[self.arm_line, self.arm_path, idx.arm_q_start, idx.arm_dof_start, cfg.dt],
+                  outputs=[self.control.joint_target_q, self.control.joint_target_qd])
 
     def step(self):
         """Advance all worlds by one control step (``substeps`` physics steps)."""

@@ -1,15 +1,16 @@
 """The arms' joint-target profile ("ramp" arm drive): each control step, the joints run along the
-straight joint-space line from their measured angles to the IK's solution for the TCP target, with
-bounded speed and acceleration, and the profile's speed as the velocity target.
+straight joint-space line from where their command stands to the IK's solution for the TCP target,
+with bounded speed and acceleration, and the profile's speed as the velocity target.
 
 A position target that jumps once per control step is chased by a PD whose damping pulls
 towards zero speed, so a joint covers only ~60 % of the step. Along a profile, the position
 error stays small and the damping term drives the joint at the profile's speed. The path
-parameter s runs from 0 (the measured angles) to 1 (the IK's solution); all joints share it, so
-they arrive together. It starts at the measured speed along the line, accelerates up to the
+parameter s runs from 0 (the command's angles) to 1 (the IK's solution); all joints share it, so
+they arrive together. It starts at the command's speed along the line, accelerates up to the
 speed cap and brakes in time to stop on the target (the time-optimal braking curve
 v = sqrt(2 a d)): a long move cruises at the cap across control steps, a short one stops on its
-target instead of coasting past it. The line is planned again every control step.
+target instead of coasting past it. The line is planned again every control step, from the last
+step's command, or from the measured state when the arm is far from it (a reset, contact).
 """
 
 from __future__ import annotations
@@ -35,13 +36,14 @@ def begin_arm_profile(
     line: wp.array3d[wp.vec2],  # (N, 2, 7) start and end angle of each joint
     path: wp.array2d[wp.vec4],  # (N, 2) s, ds/dt, top ds/dt, top d2s/dt2
 ):
-    """One thread per (world, arm): the line from the measured angles to the IK's and the limits along it."""
+    """One thread per (world, arm): the line from the command's (or the measured) angles to the IK's, the
+    start speed and the limits along it."""
     w, arm = wp.tid()
     q_start = arm_q_start[w, arm]
     qd_start = arm_dof_start[w, arm]
     # Start where last step's command ended, at its speed, unless the arm is far from it in angle or
-    # speed (a reset, a blocked arm): re-planning from the measured state, which lags the command, would start faster
-    # than the command was and overshoot the target.
+    # speed (a reset, a blocked arm): re-planning from the measured state, which lags the command,
+    # would start faster than the command was and overshoot the target.
     prev = path[w, arm]
     resync = bool(False)
     for j in range(ARM_JOINTS):

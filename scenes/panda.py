@@ -70,9 +70,10 @@ FINGER_MASS = 0.015
 
 # Joint-space PD gains [N m/rad, N m s/rad] per arm drive (``PandaConfig.arm_drive``) and rotor armature.
 # "step": one position target per control step, stiff enough to track IK targets at 10 Hz; the damping
-# pulls towards zero speed, so the joints cover only ~60 % of each step. "ramp": the target ramps over
-# the substeps with the ramp speed as velocity target (no lag to make up), so softer gains suffice, and
-# they keep the 12 N m wrist drives out of saturation (stiffer ramp gains oscillated after a fast stop).
+# pulls towards zero speed, so the joints cover only ~60 % of each step. "ramp": position and velocity
+# targets follow a profile over the substeps (``kernels.drive``; no lag to make up), so softer gains
+# suffice and keep the 12 N m wrist drives out of saturation (with the "step" gains the scripted expert
+# did worse: 0.81 / 0.75 on 1-block local / handover).
 ARM_GAINS = {
     "step": ((4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0), (450.0, 450.0, 350.0, 350.0, 200.0, 200.0, 200.0)),
     "ramp": ((1350.0, 1350.0, 1050.0, 1050.0, 600.0, 600.0, 600.0), (225.0, 225.0, 175.0, 175.0, 100.0, 100.0, 100.0)),
