@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [refactor|experts|experts_quick|sacspeed|toy|core|one|mini|diff|sac|learn|overlap|soak|finetune|redesign|options]
+# Usage: bash benchmarks/gpu_session.sh [speed|train_bg|watch|refactor|experts|experts_quick|sacspeed|toy|core|one|mini|diff|sac|learn|overlap|soak|finetune|redesign|options]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -139,6 +139,33 @@ if [ "$mode" = "learn" ]; then
   timeout 200 python -m benchmarks.sac_speed --device cuda --updates 100 --warmup 10 \
     --variants ${SAC_VARIANTS:-eager bf16+fused cuda_graph cuda_graph+bf16+fused compile} --out "$OUT/sac_speed.jsonl" 2>&1 | grep -v "^Module" | tail -5
   sim_training ${SIM_TIMEOUT:-380} "${SAC_MINUTES:-4}" 40 --updates-per-iteration ${UPI:-32}
+fi
+if [ "$mode" = "speed" ]; then
+  # Issue 27, call 2: updates/s and TFLOP/s at batch 4096 with 1, 2 and 8 active blocks of 8 slots: the
+  # learner before issue 27 (fp32-all: eager fp32, every slot) against the active slots only, TF32, graphs, bf16.
+  timeout 330 python -m benchmarks.sac_speed --device cuda --updates ${SPEED_UPDATES:-60} --warmup 6 --active 1 2 8 \
+    --variants ${SAC_VARIANTS:-fp32-all eager cuda_graph cuda_graph+bf16+fused} --out "$OUT/sac_speed.jsonl" 2>&1 \
+    | grep -v "^Module" | python -c "import json,sys
+for line in sys.stdin:
+    try: r = json.loads(line)
+    except ValueError: print(line.rstrip()); continue
+    print(r.get('variant'), 'active', r.get('active'), 'slots', r.get('slots_run'), r.get('updates_per_s'), 'upd/s',
+          r.get('tflop_per_s'), 'TFLOP/s', r.get('tflop_per_update'), 'TFLOP/upd', r.get('error', ''))"
+fi
+if [ "$mode" = "train_bg" ]; then
+  # Issue 27: one continuous training run at 4096 worlds in its own session (it outlives this call while the
+  # machine is held); later calls `bash benchmarks/gpu_session.sh watch`. TRAIN_MINUTES, SAC_ARGS pass through.
+  rm -rf /tmp/sac; mkdir -p /tmp/sac
+  setsid nohup python -m train.sac --device cuda --num-envs 4096 --max-minutes "${TRAIN_MINUTES:-11}" --log-dir /tmp/sac \
+    --log-every 25 --eval-every ${EVAL_EVERY:-150} --eval-objects 1 --eval-gap 0.30 --eval-opposite 0.8 \
+    ${SAC_ARGS:-} > /tmp/sac.log 2>&1 < /dev/null &
+  sleep ${WATCH_S:-60}; grep -v "^Module" /tmp/sac.log | tail -20
+fi
+if [ "$mode" = "watch" ]; then
+  # Issue 27: wait WATCH_S seconds (the machine stays held), then the training log and metrics under $OUT.
+  sleep ${WATCH_S:-540}; grep -v "^Module" /tmp/sac.log | tail -${WATCH_LINES:-30}
+  cp /tmp/sac.log "$OUT/sac.log"; [ -f /tmp/sac/metrics.jsonl ] && cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"
+  nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
 fi
 if [ "$mode" = "overlap" ]; then
   # Issue 21 item 3: the env's share of an iteration while training at 4096 worlds (default update budget; the

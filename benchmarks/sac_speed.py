@@ -1,13 +1,15 @@
 """SAC update throughput (issues 11 and 21): updates/s at a given batch, per update variant.
 
-The replay is filled from the toy env (pure torch, the sim's exact observation layout, 8 active
-blocks so every token slot is used), so the numbers are the learner's alone; the sim's cost while
+The replay is filled from the toy env (pure torch, the sim's exact observation layout, 8 slots of
+which ``--active`` blocks are active), so the numbers are the learner's alone; the update runs the
+active slots only (as the runner does) unless ``--all-slots``; TFLOP/s counts one update's FLOPs
+(torch's FlopCounterMode on an eager update of the same shapes); the sim's cost while
 training is on the trainer's progress line. Each variant: warm-up updates (compiles, captures),
 then timed updates between two CUDA syncs, and the batch part alone (sample, relabel, n-step);
 on CUDA one batch and one update then run under ``torch.cuda.set_sync_debug_mode("error")``, so a
 host sync in either shows up as ``host_syncs``. One JSON line per variant.
 
-    python -m benchmarks.sac_speed --device cuda --variants eager bf16 fused compile cuda_graph cuda_graph+bf16
+    python -m benchmarks.sac_speed --device cuda --active 1 2 8 --variants fp32-all eager cuda_graph cuda_graph+bf16+fused
     python -m benchmarks.sac_speed --device cpu --num-envs 64 --batch-size 256 --updates 5 --warmup 2 --variants eager cuda_graph
 """
 
@@ -20,9 +22,12 @@ import time
 import torch
 
 from train.cli import build_configs, build_runner, parse_args
+from train.replay import trim_slots
 
 GRAPH = ["--update-mode", "cuda_graph"]
 VARIANTS = {
+    "fp32-all": ["--tf32", "off"],  # the default before issue 27 (with --all-slots: every slot)
+    "fp32": ["--tf32", "off"],
     "eager": [],
     "bf16": ["--bf16"],
     "fused": ["--fused-adam"],
@@ -31,6 +36,7 @@ VARIANTS = {
     "compile+bf16": ["--compile", "--bf16"],
     "compile-ro": ["--compile", "--compile-mode", "reduce-overhead"],
     "cuda_graph": GRAPH,
+    "cuda_graph+fp32": GRAPH + ["--tf32", "off"],
     "cuda_graph+bf16": GRAPH + ["--bf16"],
     "cuda_graph+fused": GRAPH + ["--fused-adam"],
     "cuda_graph+bf16+fused": GRAPH + ["--bf16", "--fused-adam"],
@@ -52,15 +58,30 @@ def host_syncs(fn) -> str:
         torch.cuda.set_sync_debug_mode("default")
 
 
-def time_variant(name: str, args) -> dict:
+def update_flops(runner) -> int:
+    """FLOPs of one eager update (forward and backward) at the runner's batch and slot count."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    agent = runner.agent
+    batch = agent.make_batch(runner.replay, runner.generator)
+    if runner.slots < batch.mask.shape[-1]:
+        batch = trim_slots(batch, runner.slots)
+    with FlopCounterMode(display=False) as counter:
+        agent._update(batch, True)
+    return counter.get_total_flops()
+
+
+def time_variant(name: str, active: int, args) -> dict:
     argv = ["--env", "toy", "--num-envs", str(args.num_envs), "--device", args.device, "--batch-size",
             str(args.batch_size), "--symmetry", args.symmetry, "--relabel", args.relabel, "--log-dir", "/tmp/sac_speed"]
     configs = build_configs(parse_args(argv + VARIANTS[name]))
-    configs["env"] = type(configs["env"])(**{**configs["env"].__dict__, "num_objects": 8})
+    configs["env"] = type(configs["env"])(**{**configs["env"].__dict__, "num_objects": active})
     runner = build_runner(configs)
     obs = runner.env.reset()
     for _ in range(args.fill_steps):
         obs = runner.collect(obs)
+    if args.all_slots or name.endswith("-all"):
+        runner.slots = runner.env.max_objects
     cuda = runner.device.type == "cuda"
     sync = torch.cuda.synchronize if cuda else (lambda: None)
 
@@ -76,7 +97,10 @@ def time_variant(name: str, args) -> dict:
     dt = timed(runner.update, args.updates)
     make_batch = lambda: runner.agent.make_batch(runner.replay, runner.generator)  # noqa: E731
     batch_s = timed(make_batch, args.updates)
-    row = {"bench": "sac_speed", "variant": name, "flags": " ".join(VARIANTS[name]),
+    flops = update_flops(runner)
+    row = {"bench": "sac_speed", "variant": name, "flags": " ".join(VARIANTS[name]), "active": active,
+           "slots_run": runner.slots, "tflop_per_update": round(flops / 1e12, 3),
+           "tflop_per_s": round(flops * args.updates / dt / 1e12, 1),
            "device": torch.cuda.get_device_name() if cuda else "cpu", "batch": args.batch_size,
            "symmetry": args.symmetry, "relabel": args.relabel, "tokens": runner.env.max_objects,
            "updates": args.updates, "updates_per_s": round(args.updates / dt, 1),
@@ -96,6 +120,8 @@ def main(argv=None):
     p.add_argument("--batch-size", type=int, default=4096)
     p.add_argument("--symmetry", default="both")
     p.add_argument("--relabel", default="object")
+    p.add_argument("--active", type=int, nargs="+", default=[8], help="active blocks of the 8 slots, one run each")
+    p.add_argument("--all-slots", action="store_true", help="run all 8 slots (the learner before issue 27)")
     p.add_argument("--fill-steps", type=int, default=50)
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--updates", type=int, default=200)
@@ -104,16 +130,17 @@ def main(argv=None):
                    choices=sorted(VARIANTS), metavar="VARIANT", help=f"any of {', '.join(VARIANTS)}")
     p.add_argument("--out", help="append JSON lines here")
     args = p.parse_args(argv)
-    for name in args.variants:
-        torch.manual_seed(0)
-        try:
-            row = time_variant(name, args)
-        except Exception as e:  # one failing option must not hide the others' numbers
-            row = {"bench": "sac_speed", "variant": name, "error": f"{type(e).__name__}: {e}"[:300]}
-        print(json.dumps(row), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(row) + "\n")
+    for active in args.active:
+        for name in args.variants:
+            torch.manual_seed(0)
+            try:
+                row = time_variant(name, active, args)
+            except Exception as e:  # one failing option must not hide the others' numbers
+                row = {"bench": "sac_speed", "variant": name, "active": active, "error": f"{type(e).__name__}: {e}"[:300]}
+            print(json.dumps(row), flush=True)
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
 
 
 if __name__ == "__main__":

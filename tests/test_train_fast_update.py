@@ -55,10 +55,10 @@ def test_static_buffer_update_gives_the_eager_losses(config):
 def test_static_buffers_are_reused_and_need_one_batch_shape():
     _, fast = agents()
     fast.update_batch(random_batch(1))
-    static = fast._graphed.static
+    static = fast._graphed.static[3]
     tokens = static.tokens
     fast.update_batch(random_batch(2))
-    assert fast._graphed.static.tokens is tokens, "the same tensors every update (a graph's fixed addresses)"
+    assert fast._graphed.static[3].tokens is tokens, "the same tensors every update (a graph's fixed addresses)"
     assert torch.equal(tokens, random_batch(2).tokens)
     with pytest.raises(ValueError, match=r"needs one batch shape: tokens was captured as \(32, 3, 24\)"):
         fast.update_batch(random_batch(3, n=16))

@@ -199,6 +199,7 @@ def test_resume_restores_every_piece_of_learner_state(tmp_path):
     assert not torch.equal(next(resumed.agent.policy.parameters()), next(first.agent.policy.parameters()))
     resumed.load(str(path))
     resumed.replay = replay
+    resumed.slots = first.slots  # set from the replay at each env step; no step here
     assert (resumed.iteration, resumed.env_steps) == (3, 3 * 8)
     after_resume = [{k: float(v) for k, v in resumed.update().items()} for _ in range(2)]
     assert after_resume == uninterrupted

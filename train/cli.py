@@ -44,8 +44,9 @@ FLAGS = {  # section -> {config field: flag}; the flag's argparse dest is its na
               "updates_per_iteration": "--updates-per-iteration",
               "replay_ratio": "--replay-ratio", "log_every": "--log-every",
               "checkpoint_minutes": "--checkpoint-minutes", "eval_every": "--eval-every",
+              "eval_objects": "--eval-objects", "eval_gap": "--eval-gap", "eval_opposite": "--eval-opposite",
               "max_nonfinite_streak": "--max-nonfinite-streak", "overlap_collection": "--overlap-collection"},
-    "sac": {"batch_size": "--batch-size", "compile": "--compile", "bf16": "--bf16", "compile_mode": "--compile-mode",
+    "sac": {"batch_size": "--batch-size", "compile": "--compile", "bf16": "--bf16", "tf32": "--tf32", "compile_mode": "--compile-mode",
             "fused_adam": "--fused-adam", "update_mode": "--update-mode", "target_entropy": "--target-entropy",
             "log_alpha_clamp": "--log-alpha-clamp"},
     "network": {"symmetry": "--symmetry"},
@@ -105,10 +106,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--capacity", type=int, help="replay transitions (default 4e6)")
     p.add_argument("--log-every", type=int, help="iterations between progress lines")
     p.add_argument("--eval-every", type=int, help="iterations between deterministic evaluation episodes (0: none)")
+    p.add_argument("--eval-objects", type=int, help="evaluate at this many blocks (default: the curriculum's count)")
+    p.add_argument("--eval-gap", type=float, help="evaluate at this table gap [m] (default: the curriculum's)")
+    p.add_argument("--eval-opposite", type=float, help="evaluate at this opposite-goal probability "
+                   "(default: the curriculum's)")
     p.add_argument("--checkpoint-minutes", type=float, help="minutes between checkpoints (default 10)")
     p.add_argument("--compile", action="store_true", default=None, help="torch.compile the networks")
     p.add_argument("--compile-mode", choices=COMPILE_MODES, help="torch.compile mode with --compile (default: default)")
     p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (CUDA)")
+    p.add_argument("--tf32", type=on_off, metavar="on|off", help="TF32 matmuls on CUDA (default on)")
     p.add_argument("--fused-adam", action="store_true", default=None, help="fused Adam kernels (CUDA)")
     p.add_argument("--update-mode", choices=UPDATE_MODES, help="eager (default) or cuda_graph: the update replayed "
                    "from one captured CUDA graph")
@@ -156,6 +162,13 @@ def build_configs(args: argparse.Namespace, saved: dict | None = None) -> dict:
 
         configs["env"] = config_from_dict(ToyConfig, {"seed": seed, **(data.get("toy") or {})}, "ToyConfig")
     return configs
+
+
+def on_off(text: str) -> bool:
+    """argparse type of an on|off flag."""
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+    return text == "on"
 
 
 def flag_values(args: argparse.Namespace, fields: dict[str, str]) -> dict:

@@ -12,6 +12,10 @@ Capture follows torch's recipe: a few warm-up updates on a side stream (cuBLAS h
 state), then the capture. The warm-up must not train, so every learner tensor it changed is put
 back in place afterwards (a fresh Adam state back to zero), and so is the CUDA RNG.
 
+The learner runs only the token slots in use (``SAC.update``'s ``slots``), so the batch's slot
+count changes as the object curriculum climbs: one set of static tensors and graphs per slot
+count, captured the first time it comes, all in one memory pool (they never run at once).
+
 On the CPU the same static-buffer path runs uncaptured, so a CPU test checks it against eager.
 """
 
@@ -29,42 +33,49 @@ WARMUP_UPDATES = 3
 
 
 class GraphedUpdate:
-    """``agent``'s update on static batch tensors, replayed from one CUDA graph per actor/no-actor step."""
+    """``agent``'s update on static batch tensors, replayed from one CUDA graph per (slot count,
+    actor/no-actor step)."""
 
     def __init__(self, agent):
         self.agent = agent
-        self.static: Batch | None = None
-        self.graphs: dict[bool, tuple[torch.cuda.CUDAGraph, dict]] = {}
+        self.static: dict[int, Batch] = {}
+        """Slot count -> the static batch its graphs read."""
+        self.graphs: dict[tuple[int, bool], tuple[torch.cuda.CUDAGraph, dict]] = {}
+        self.pool = None
 
     def __call__(self, batch: Batch, with_actor: bool) -> dict[str, torch.Tensor]:
         static = self.copy_in(batch)
         if self.agent.device.type != "cuda":
             return self.agent._update(static, with_actor)
-        if with_actor not in self.graphs:
-            self.graphs[with_actor] = self.capture(static, with_actor)
-        graph, out = self.graphs[with_actor]
+        key = (static.mask.shape[-1], with_actor)
+        if key not in self.graphs:
+            self.graphs[key] = self.capture(static, with_actor)
+        graph, out = self.graphs[key]
         graph.replay()
         return out
 
     def copy_in(self, batch: Batch) -> Batch:
-        """Copy ``batch`` into the static tensors (made on the first call); discount None is γ."""
+        """Copy ``batch`` into the static tensors of its slot count (made on its first call); discount None is γ."""
         discount = batch.discount if batch.discount is not None else torch.full_like(batch.reward, self.agent.config.gamma)
         values = {name: getattr(batch, name) for name in STATIC_FIELDS if name != "discount"} | {"discount": discount}
-        if self.static is None:
+        slots = batch.mask.shape[-1]
+        if slots not in self.static:
             rest = {f.name: None for f in fields(Batch) if f.name not in STATIC_FIELDS}
-            self.static = Batch(**{name: v.detach().clone() for name, v in values.items()},
-                                **{**rest, "truncated": torch.zeros_like(batch.reward)})
-            return self.static
+            self.static[slots] = Batch(**{name: v.detach().clone() for name, v in values.items()},
+                                       **{**rest, "truncated": torch.zeros_like(batch.reward)})
+            return self.static[slots]
+        static = self.static[slots]
         for name, value in values.items():
-            target = getattr(self.static, name)
+            target = getattr(static, name)
             if target.shape != value.shape:
                 raise ValueError(f"SACConfig.update_mode 'cuda_graph' needs one batch shape: {name} was captured as "
                                  f"{tuple(target.shape)}, got {tuple(value.shape)}")
             target.copy_(value)
-        return self.static
+        return static
 
     def learner_tensors(self) -> list[torch.Tensor]:
-        return self.agent.guard.tensors()  # networks, target, log alpha, Adam's state
+        guard = self.agent.guard  # networks, target, log alpha, Adam's state, the guard's counters
+        return [*guard.tensors(), guard.skipped, guard.streak, guard.peak]
 
     def capture(self, static: Batch, with_actor: bool):
         a = self.agent
@@ -84,6 +95,8 @@ class GraphedUpdate:
                 t.copy_(before[id(t)]) if id(t) in before else t.zero_()  # Adam state born in the warm-up
         torch.cuda.set_rng_state(rng, device)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        if self.pool is None:
+            self.pool = torch.cuda.graph_pool_handle()
+        with torch.cuda.graph(graph, pool=self.pool):
             out = a._update(static, with_actor)
         return graph, out

@@ -18,6 +18,7 @@ valid flags, no redraws and no host sync).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -85,6 +86,9 @@ class ReplayBuffer:
         self._worlds = torch.arange(n, device=dev)
         self.head = 0  # next row to write (host int: advanced once per add, no sync)
         self.added = 0  # rows written so far
+        self.slot_extent = z((), dtype=torch.long)
+        """1 + the last active slot of any transition ever stored (0-d, on the device): every stored
+        row's active slots lie in the first ``slot_extent`` (the learner runs only those)."""
 
     @property
     def filled(self) -> int:
@@ -112,6 +116,7 @@ class ReplayBuffer:
         self.truncated[r] = truncated
         self.valid[r] = valid
         self.gap[r] = gap
+        torch.maximum(self.slot_extent, slot_extent(mask), out=self.slot_extent)
         if cost is None:
             self.cost[r].zero_()
         else:
@@ -174,6 +179,24 @@ class ReplayBuffer:
 
     def state_dict(self) -> dict:
         return {"rows": self.rows, "num_envs": self.num_envs}
+
+
+def slot_extent(mask: torch.Tensor) -> torch.Tensor:
+    """0-d long: 1 + the index of the last active slot of any row of ``mask`` (..., K) (0: none).
+
+    An upper bound of every row's active slots that never drops one, prefix or not."""
+    k = mask.shape[-1]
+    position = torch.arange(1, k + 1, device=mask.device)
+    return torch.where(mask > 0.5, position, 0).amax() if mask.numel() else torch.zeros((), dtype=torch.long,
+                                                                                      device=mask.device)
+
+
+def trim_slots(batch: Batch, slots: int) -> Batch:
+    """``batch`` with its tokens and mask cut to the first ``slots`` slots (views; the other fields
+    shared). Exact when no row has an active slot at or past ``slots``: inactive slots change no
+    network output."""
+    return dataclasses.replace(batch, tokens=batch.tokens[:, :slots], next_tokens=batch.next_tokens[:, :slots],
+                               mask=batch.mask[:, :slots])
 
 
 def finite_rows(tokens, next_tokens, action, reward, gap) -> torch.Tensor:

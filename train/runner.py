@@ -31,7 +31,7 @@ from .checkpoint import check_resumable, provenance, read_checkpoint
 from .distributed import Distributed
 from .evaluation.rounds import first_episodes, stratum_table
 from .metrics import MetricsWriter
-from .replay import ReplayBuffer
+from .replay import ReplayBuffer, slot_extent
 from .sac import SAC
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -71,6 +71,13 @@ class TrainConfig:
     eval_every: int = 0
     """Iterations between evaluations (0: none): one deterministic episode per world, success by
     object count x handover count (``Runner.evaluate``), logged and on the progress line."""
+    eval_objects: int = 0
+    """Periodic evaluation at this many blocks (0: the object curriculum's current count), so a
+    learning curve at one fixed task exists while the curricula move."""
+    eval_gap: float = -1.0
+    """Periodic evaluation at this table gap [m] (negative: the gap curriculum's current value)."""
+    eval_opposite: float = -1.0
+    """Periodic evaluation at this opposite-goal probability (negative: the curriculum's current value)."""
     torch_threads: int = 1
     """CPU threads for torch ops (1: no spin-waiting on a shared CPU; 0: torch's default)."""
     max_nonfinite_streak: int = 20
@@ -92,6 +99,13 @@ class TrainConfig:
                      "torch_threads", "eval_every", "max_nonfinite_streak"):
             if not 0 <= getattr(self, name) < math.inf:
                 raise ValueError(f"TrainConfig.{name} must be >= 0 and finite, got {getattr(self, name)}")
+        if not 0 <= self.eval_objects <= 8:
+            raise ValueError(f"TrainConfig.eval_objects must be in [0, 8] (0: the curriculum's), got {self.eval_objects}")
+        if not (self.eval_gap < 0.0 or 0.0 <= self.eval_gap <= 1.0):
+            raise ValueError(f"TrainConfig.eval_gap must be in [0, 1] m (negative: the curriculum's), got {self.eval_gap}")
+        if not (self.eval_opposite < 0.0 or 0.0 <= self.eval_opposite <= 1.0):
+            raise ValueError(f"TrainConfig.eval_opposite must be in [0, 1] (negative: the curriculum's), "
+                             f"got {self.eval_opposite}")
         if not 0.0 < self.replay_ratio <= 1e6:
             raise ValueError(f"TrainConfig.replay_ratio must be in (0, 1e6], got {self.replay_ratio}")
         if self.overlap_collection and self.steps_per_iteration != 1:
@@ -165,6 +179,9 @@ class Runner:
         iteration, None) when it overlapped them."""
         self._collect_stream = (torch.cuda.Stream(device=self.device)
                                 if train.overlap_collection and self.device.type == "cuda" else None)
+        self.slots = env.max_objects
+        """Token slots the learner runs (:meth:`update_slots`): the first ones, holding every active
+        slot of the observation acted on and of every stored transition."""
 
     # --- loop -----------------------------------------------------------------------
     def collect(self, obs):
@@ -196,11 +213,18 @@ class Runner:
         """(tokens, mask, action) of one step: copies of the observation (the env overwrites its
         views) and the stochastic policy's action (uniform random until the first update)."""
         tokens, mask = obs.tokens.clone(), obs.object_mask.clone()
+        self.update_slots(mask)
         if self.agent.updates == 0:
             action = 2.0 * torch.rand(tokens.shape[0], self.env.num_actions, device=self.device, generator=self.generator) - 1.0
         else:
-            action = self.agent.act(tokens, mask)
+            action = self.agent.act(tokens, mask, slots=self.slots)
         return tokens, mask, action
+
+    def update_slots(self, mask: torch.Tensor):
+        """Set :attr:`slots` to cover ``mask`` (about to be acted on and stored) and the replay: one
+        host read per env step. The object curriculum starts at 1 block of 8, so this is most of the
+        update's arithmetic saved while it climbs."""
+        self.slots = int(torch.maximum(self.replay.slot_extent, slot_extent(mask)).clamp(min=1))
 
     def store(self, tokens, mask, action, result):
         """Store one step's transitions (``result``: what ``env.step`` returned); the next observation."""
@@ -228,7 +252,7 @@ class Runner:
 
     def update(self) -> dict[str, torch.Tensor]:
         """One learner update from the replay (the algorithm makes its own batch: :meth:`SAC.update`)."""
-        return self.agent.update(self.replay, self.generator)
+        return self.agent.update(self.replay, self.generator, slots=self.slots)
 
     def learn(self) -> dict[str, torch.Tensor]:
         """The iteration's ``updates_per_iteration`` updates; the last one's losses."""
@@ -313,6 +337,9 @@ class Runner:
         kept = (env.episode_stats, env.curriculum_stats, env.curriculum)
         saved = [t.clone() for t in kept]
         self.replay.end_episodes()
+        with torch.no_grad():
+            for i, value in self.eval_task().items():
+                env.curriculum[i] = value
 
         def policy(obs):
             return self.agent.act(obs.tokens, obs.object_mask, deterministic=True)
@@ -322,6 +349,15 @@ class Runner:
         for t, s in zip(kept, saved):
             t.copy_(s)
         return self.distributed.sum_(stratum_table(episodes, env.max_objects)).cpu()
+
+    def eval_task(self) -> dict[int, float]:
+        """{curriculum slot: value} the periodic evaluation fixes (``TrainConfig.eval_*``; slots in
+        ``VecEnv.curriculum`` order: gap, opposite-goal probability, object count)."""
+        cfg = self.train
+        fixed = {0: cfg.eval_gap if cfg.eval_gap >= 0.0 else None,
+                 1: cfg.eval_opposite if cfg.eval_opposite >= 0.0 else None,
+                 2: float(cfg.eval_objects) if cfg.eval_objects > 0 else None}
+        return {i: v for i, v in fixed.items() if v is not None}
 
     def keep_best(self, table: torch.Tensor) -> bool:
         """Save ``best.pt`` when an evaluation beats the best one at the same curriculum values, or

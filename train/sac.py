@@ -42,7 +42,7 @@ from .distributed import Distributed
 from .graphed import GraphedUpdate
 from .networks import NetworkConfig
 from .relabel import RelabelConfig, n_step, relabel
-from .replay import Batch, ReplayBuffer
+from .replay import Batch, ReplayBuffer, trim_slots
 from .symmetry import Critic, Policy, build_networks
 
 REFERENCE_TARGET_ENTROPY = math.log(8.0)
@@ -87,6 +87,8 @@ class SACConfig:
     static-buffer path runs uncaptured)."""
     bf16: bool = False
     """bfloat16 autocast of the forward passes (CUDA only)."""
+    tf32: bool = True
+    """TF32 matmuls and convolutions on CUDA (torch's process-wide switch, set by the agent)."""
     fused_adam: bool = False
     """Fused Adam kernels (CUDA only)."""
 
@@ -238,6 +240,8 @@ class SAC:
         self.target_entropy = config.target_entropy
         # Fused kernels on CUDA when asked; else the multi-tensor path (fewer small ops, faster on CPU).
         cuda = self.device.type == "cuda"
+        if cuda:
+            torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = config.tf32
         fused = {"fused": True} if config.fused_adam and cuda else {"foreach": True}
         # Adam's step count on the device: a CUDA graph replays it, and the non-finite guard restores
         # it without a host sync.
@@ -263,9 +267,22 @@ class SAC:
                               cache_enabled=self._graphed is None)
 
     @torch.no_grad()
-    def act(self, tokens: torch.Tensor, mask: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+    def act(self, tokens: torch.Tensor, mask: torch.Tensor, deterministic: bool = False,
+            slots: int | None = None) -> torch.Tensor:
+        """Actions (N, 8) of the policy; ``slots``: run only the first ``slots`` token slots (every
+        row's active slots must lie there: :func:`train.replay.slot_extent`; None: all)."""
+        if slots is not None and slots < mask.shape[-1]:
+            self._check_slots(mask, slots)
+            tokens, mask = tokens[:, :slots], mask[:, :slots]
         with self._autocast():
-            return self._policy(tokens, mask, deterministic)[0].float()
+            # A copy: a compiled policy's output buffer may be overwritten by its next replay.
+            return self._policy(tokens, mask, deterministic)[0].float().clone()
+
+    def _check_slots(self, mask: torch.Tensor, slots: int):
+        """On the CPU (where a host read is cheap) refuse a ``slots`` that would drop an active slot."""
+        if self.device.type == "cpu" and bool((mask[:, slots:] > 0.5).any()):
+            raise ValueError(f"SAC: a row has an active slot past the first {slots} slots the learner was asked "
+                             f"to run; they would be dropped")
 
     def _step(self, optimizer, loss, params):
         params = list(params)
@@ -285,9 +302,17 @@ class SAC:
         batch = relabel(batch, replay, self.relabel_config, self.task, self.scene, generator)
         return n_step(batch, replay, cfg.n_step, cfg.gamma, self.task)
 
-    def update(self, replay: ReplayBuffer, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """One update of Alg. 1 from ``replay``: :meth:`make_batch`, then :meth:`update_batch`."""
-        return self.update_batch(self.make_batch(replay, generator))
+    def update(self, replay: ReplayBuffer, generator: torch.Generator | None = None,
+               slots: int | None = None) -> dict[str, torch.Tensor]:
+        """One update of Alg. 1 from ``replay``: :meth:`make_batch`, then :meth:`update_batch` on its
+        first ``slots`` token slots (None: all). Every stored row's active slots lie in the first
+        ``replay.slot_extent``, and inactive slots change no output, so any ``slots`` at or above
+        it gives the same update (up to float reassociation) for a fraction of the work."""
+        batch = self.make_batch(replay, generator)
+        if slots is not None and slots < batch.mask.shape[-1]:
+            self._check_slots(batch.mask, slots)
+            batch = trim_slots(batch, slots)
+        return self.update_batch(batch)
 
     def update_batch(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One critic step (and, every ``actor_every``, actor and α steps) and a target update on ``batch``.
