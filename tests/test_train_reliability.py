@@ -14,6 +14,7 @@ import time
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from kernels.task import END_REASONS
 from tests.toy_runs import TINY_TOY_YAML, tiny_toy_runner
@@ -87,6 +88,43 @@ def test_a_nonfinite_update_changes_nothing_and_is_counted(trained, field):
     out = agent.update_batch(batch)
     assert bool(out["nonfinite/ok"]) and int(agent.guard.streak) == 0 and int(agent.guard.peak) == 1
     assert not all(torch.equal(a, b) for a, b in zip(learner_values(agent), before))
+
+
+class OpCount(TorchDispatchMode):
+    """Counts the ATen ops dispatched inside it (what the host pays per update, eager)."""
+
+    def __init__(self):
+        super().__init__()
+        self.ops = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.ops += 1
+        return func(*args, **(kwargs or {}))
+
+
+def test_the_guards_host_cost_does_not_grow_with_the_network():
+    """The guard works on persistent flat buffers: a fixed handful of ops per update whatever the
+    networks' size (a flatten per tensor cost 2 x 620 copies plus a cat and split: 3.1k of the
+    default update's 6.8k ops), and the default update dispatches under 4,000 ops (6,772 with the
+    per-tensor guard, counted on the CPU at batch 32)."""
+    from train.networks import NetworkConfig
+    from train.sac import SAC, SACConfig
+    from tests.test_train_slots import prefix_batch
+
+    batch = prefix_batch(0, 2, n=32)
+    for network, most in ((NetworkConfig(width=16, heads=2, layers=1, feedforward=16, head_hidden=16), 4000),
+                          (NetworkConfig(), 4000)):
+        agent = SAC(SACConfig(batch_size=32), network, "cpu")
+        agent.update_batch(batch)  # Adam's state exists from here on
+        guard_ops = []
+        for step in (agent.guard.snapshot, lambda: agent.guard.settle([torch.zeros(())])):
+            with OpCount() as count:
+                step()
+            guard_ops.append(count.ops)
+        assert sum(guard_ops) <= 32, f"{len(agent.guard.tensors())} tensors: the guard took {guard_ops} ops"
+        with OpCount() as count:
+            agent.update_batch(batch)
+        assert count.ops <= most, f"one eager update dispatched {count.ops} ops"
 
 
 def test_a_skipped_first_update_leaves_adams_state_fresh(tmp_path, trained):

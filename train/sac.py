@@ -167,16 +167,21 @@ class NonFiniteGuard:
     """Undoes an update that produced a non-finite loss, parameter or optimiser value, on the device.
 
     :meth:`snapshot` copies every learner tensor (networks, target critic, log α, Adam's moments and
-    step counts) into one flat buffer before the update; :meth:`settle` afterwards keeps the new
-    values where all of them and the losses are finite, else puts the snapshot back (Adam state born
-    in this update back to zeros, its fresh value), so a skipped update changes nothing but the
-    counters: ``skipped`` (total), ``streak`` (in a row, now) and ``peak`` (the longest streak since
-    the runner last reset it). No host sync, so it runs inside a CUDA graph too."""
+    step counts) into one persistent flat buffer before the update; :meth:`settle` afterwards keeps
+    the new values where all of them and the losses are finite, else puts the snapshot back (Adam
+    state born in this update back to zeros, its fresh value), so a skipped update changes nothing
+    but the counters: ``skipped`` (total), ``streak`` (in a row, now) and ``peak`` (the longest
+    streak since the runner last reset it). No host sync, so it runs inside a CUDA graph too; a
+    handful of multi-tensor ops whatever the networks' size (no per-tensor flatten)."""
 
     def __init__(self, agent: "SAC"):
         self.agent = agent
         z = lambda: torch.zeros((), dtype=torch.long, device=agent.device)  # noqa: E731
         self.skipped, self.streak, self.peak = z(), z(), z()
+        self._ids: list[int] | None = None
+        self._before = self._after = None  # flat float32 buffers of every learner value
+        self._before_views: list[torch.Tensor] = []
+        self._after_views: list[torch.Tensor] = []
 
     def tensors(self) -> list[torch.Tensor]:
         a = self.agent
@@ -186,32 +191,45 @@ class NonFiniteGuard:
                 tensors += [v for v in state.values() if isinstance(v, torch.Tensor)]
         return tensors
 
-    def snapshot(self) -> tuple[list[int], list[int], torch.Tensor]:
-        tensors = self.tensors()
-        return [id(t) for t in tensors], [t.numel() for t in tensors], flat(tensors)
+    def _fit(self, tensors: list[torch.Tensor]):
+        """Buffers laid out for ``tensors``; a snapshot already taken carries over, tensors new since
+        (Adam's state in its first step) start at zero. Runs when the learner's tensors change only."""
+        ids = [id(t) for t in tensors]
+        if ids == self._ids:
+            return
+        sizes = [t.numel() for t in tensors]
+        device = self.agent.device
+        before, after = torch.zeros(sum(sizes), device=device), torch.empty(sum(sizes), device=device)
+        before_views = [v.view(t.shape) for v, t in zip(before.split(sizes), tensors)]
+        old = dict(zip(self._ids or [], self._before_views))
+        with torch.no_grad():
+            for i, view in zip(ids, before_views):
+                if i in old:
+                    view.copy_(old[i])
+        self._ids, self._before, self._after, self._before_views = ids, before, after, before_views
+        self._after_views = [v.view(t.shape) for v, t in zip(after.split(sizes), tensors)]
 
     @torch.no_grad()
-    def settle(self, snapshot: tuple[list[int], list[int], torch.Tensor], losses: list[torch.Tensor]) -> torch.Tensor:
-        """Keep the update if every loss and learner value is finite, else restore ``snapshot``; returns ok."""
-        ids, sizes, before = snapshot
+    def snapshot(self):
+        """Copy every learner value into the persistent snapshot buffer (one multi-tensor copy)."""
         tensors = self.tensors()
-        after = flat(tensors)
-        if [id(t) for t in tensors] != ids:  # the first update made Adam's state: zeros before it
-            old = dict(zip(ids, before.split(sizes)))
-            before = torch.cat([old.get(id(t), before.new_zeros(t.numel())) for t in tensors])
-        ok = torch.isfinite(torch.stack([loss.detach().float() for loss in losses])).all() & torch.isfinite(after).all()
-        kept = torch.where(ok, after, before)
-        torch._foreach_copy_(tensors, [v.view_as(t) for v, t in zip(kept.split([t.numel() for t in tensors]), tensors)])
+        self._fit(tensors)
+        torch._foreach_copy_(self._before_views, tensors)
+
+    @torch.no_grad()
+    def settle(self, losses: list[torch.Tensor]) -> torch.Tensor:
+        """Keep the update if every loss and learner value is finite, else restore the snapshot; returns ok."""
+        tensors = self.tensors()
+        self._fit(tensors)  # the first update made Adam's state: zeros before it
+        torch._foreach_copy_(self._after_views, tensors)
+        ok = torch.isfinite(torch.stack([loss.detach().float() for loss in losses])).all() & torch.isfinite(self._after).all()
+        torch.where(ok, self._after, self._before, out=self._after)
+        torch._foreach_copy_(tensors, self._after_views)
         bad = (~ok).long()
         self.streak.add_(1).mul_(bad)
         torch.maximum(self.peak, self.streak, out=self.peak)
         self.skipped.add_(bad)
         return ok
-
-
-def flat(tensors: list[torch.Tensor]) -> torch.Tensor:
-    """One float32 vector of all of ``tensors``' values (a copy)."""
-    return torch.cat([t.detach().reshape(-1).float() for t in tensors])
 
 
 class SAC:
@@ -327,7 +345,7 @@ class SAC:
 
     def _update(self, batch: Batch, with_actor: bool) -> dict[str, torch.Tensor]:
         cfg = self.config
-        snapshot = self.guard.snapshot()
+        self.guard.snapshot()
         alpha = self.log_alpha.detach().exp()
         with self._autocast():
             q_loss, info = critic_loss(batch, self._policy, self._critic, self._target, alpha, cfg.gamma, cfg.huber_delta)
@@ -347,7 +365,7 @@ class SAC:
             out.update({"loss/actor": pi_loss.detach(), "loss/alpha": a_loss.detach(), "entropy": -log_pi.detach().mean()})
         soft_update(self.target_critic, self.critic, cfg.tau)
         losses = [out[k] for k in ("loss/critic", "loss/actor", "loss/alpha") if k in out]
-        out["nonfinite/ok"] = self.guard.settle(snapshot, losses)
+        out["nonfinite/ok"] = self.guard.settle(losses)
         out["nonfinite/skipped"] = self.guard.skipped
         return out
 
