@@ -182,6 +182,17 @@ class TokenEncoder(nn.Module):
         return (x * keep).sum(1) / keep.sum(1).clamp(min=1)
 
 
+def head_output(head: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """An MLP head whose last layer runs in float32 even under bf16 autocast, so Q values (whose bf16
+    step near |Q| 32-64 is 0.25, while one step of delay is worth ~0.3), means and log-stds keep full
+    precision, and so does everything made from them (twin minimum, target, log pi, the losses)."""
+    *hidden, last = head
+    for layer in hidden:
+        x = layer(x)
+    with torch.autocast(x.device.type, enabled=False):
+        return last(x.float())
+
+
 class Actor(nn.Module):
     """Tanh-Gaussian policy over ``action_dim`` actions (8 for both arms, 4 for the shared arm actor)."""
 
@@ -194,7 +205,7 @@ class Actor(nn.Module):
 
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns the pre-tanh mean and log std, each (N, action_dim)."""
-        mean, log_std = self.head(self.encoder(tokens, mask)).chunk(2, dim=-1)
+        mean, log_std = head_output(self.head, self.encoder(tokens, mask)).chunk(2, dim=-1)
         return mean, log_std.clamp(*self.log_std_range)
 
 
@@ -225,7 +236,7 @@ class QNetwork(nn.Module):
 
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         x = torch.cat((tokens, action.unsqueeze(1).expand(-1, tokens.shape[1], -1)), -1)
-        return self.head(self.encoder(x, mask)).squeeze(-1)
+        return head_output(self.head, self.encoder(x, mask)).squeeze(-1)
 
 
 class TwinQ(nn.Module):
