@@ -190,7 +190,7 @@ def head_output(head: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     for layer in hidden:
         x = layer(x)
     with torch.autocast(x.device.type, enabled=False):
-        return last(x.float())
+        return last(x.to(last.weight.dtype))  # the layer's own dtype: float32 unless made double
 
 
 class Actor(nn.Module):
