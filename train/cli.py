@@ -86,7 +86,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--symmetry", choices=SYMMETRY_MODES, help="default both")
     p.add_argument("--relabel", choices=RELABEL_MODES, help="default object")
     p.add_argument("--moved-rule", choices=MOVED_RULES, help="object relabelling keeps hindsight goals of objects that "
-                   "moved in step t or are at their goal (step, default) or moved from t to t' (window)")
+                   "moved from t to t' (window, default) or moved in step t or are at their goal (step)")
     p.add_argument("--fresh-air-prob", type=float, help="chance a fresh relabelled goal is in the air (default 0)")
     p.add_argument("--init-from", metavar="PATH", help="fine-tune: start from a trained checkpoint's networks, "
                    "optimisers and alpha with fresh counters in a log dir of its own (its settings are the defaults)")
@@ -116,8 +116,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (CUDA)")
     p.add_argument("--tf32", type=on_off, metavar="on|off", help="TF32 matmuls on CUDA (default on)")
     p.add_argument("--fused-adam", action="store_true", default=None, help="fused Adam kernels (CUDA)")
-    p.add_argument("--update-mode", choices=UPDATE_MODES, help="eager (default) or cuda_graph: the update replayed "
-                   "from one captured CUDA graph")
+    p.add_argument("--update-mode", choices=UPDATE_MODES, help="auto (default: cuda_graph on one CUDA device, "
+                   "else eager), eager, or cuda_graph: the update replayed from a captured CUDA graph")
     p.add_argument("--target-entropy", type=float, help="target entropy of the whole 8-dim action (default -8; "
                    "the reference: ln 8 = 2.0794 with --log-alpha-clamp -20 2)")
     p.add_argument("--log-alpha-clamp", type=float, nargs=2, metavar=("LOW", "HIGH"), help="clamp log alpha "
@@ -161,6 +161,7 @@ def build_configs(args: argparse.Namespace, saved: dict | None = None) -> dict:
         from bimanual_newton.toy import ToyConfig
 
         configs["env"] = config_from_dict(ToyConfig, {"seed": seed, **(data.get("toy") or {})}, "ToyConfig")
+    check_partner_hiding(configs)
     return configs
 
 
@@ -226,6 +227,17 @@ def check_types(cls, values: dict, section: str):
             raise TypeError(f"{cls.__name__}.{name} ({section}.{name}) must be a {type(default).__name__}, got {value!r}")
 
 
+def check_partner_hiding(configs: dict):
+    """``TaskConfig.hide_partner_arm`` zeroes arm 1 in the env's observation, before any mirror map: a
+    mirrored pass would see its own arm zeroed. Under symmetry the networks' own
+    ``NetworkConfig.hide_partner`` is the human-robot mode."""
+    task = getattr(configs.get("env"), "task", None)
+    symmetry = configs["network"].symmetry
+    if task is not None and task.hide_partner_arm and symmetry != "none":
+        raise ValueError(f"TaskConfig.hide_partner_arm needs --symmetry none (got {symmetry}): it hides arm 1 before "
+                         f"the mirror map; use network.hide_partner for the human-robot mode under symmetry")
+
+
 def check_capacity(train: TrainConfig, replay: ReplayConfig):
     """The replay ring must hold at least one iteration of every world."""
     transitions = train.num_envs * train.steps_per_iteration
@@ -271,6 +283,8 @@ def build_runner(configs: dict, distributed: Distributed | None = None) -> Runne
     own env, whose episodes are seeded ``seed + rank``."""
     train = configs["train"]
     d = distributed or Distributed()
+    if configs["sac"].update_mode == "cuda_graph" and d.active:  # before the env is built
+        raise ValueError("--update-mode cuda_graph is for one process; use eager or auto under torchrun")
     torch.manual_seed(train.seed)
     if train.torch_threads > 0:
         torch.set_num_threads(train.torch_threads)
@@ -280,7 +294,7 @@ def build_runner(configs: dict, distributed: Distributed | None = None) -> Runne
     env = make_training_env(configs, device)
     device = env.torch_device
     agent = SAC(configs["sac"], configs["network"], device, relabel=configs["relabel"], task=env.config.task,
-                scene=env.config.scene)
+                scene=env.config.scene, distributed=d)
     replay = ReplayBuffer(configs["replay"], env.num_envs, env.max_objects, device)
     return Runner(env, agent, replay, train, configs, d)
 
@@ -319,6 +333,8 @@ def main(argv=None):
                       f"{'; safety constraints on' if configs['env'].safety.enabled else ''}", flush=True)
             elif args.init_from:
                 runner.init_from(args.init_from)
+        if distributed.is_main:
+            print(learner_line(runner), flush=True)
         if runner.device.type == "cpu" and distributed.is_main:
             print(cpu_estimate(runner, args.preset), flush=True)
         try:
@@ -334,6 +350,16 @@ def main(argv=None):
     finally:
         shutdown_distributed()
     return runner
+
+
+def learner_line(runner: Runner) -> str:
+    """How the updates will run: mode (and why), precision, batch and budget."""
+    agent, sac = runner.agent, runner.agent.config
+    cuda = runner.device.type == "cuda"
+    precision = "bf16 autocast" if sac.bf16 and cuda else ("TF32" if sac.tf32 and cuda else "fp32")
+    return (f"learner: {agent.update_mode} updates ({agent.update_mode_reason}), {precision}, batch {sac.batch_size}, "
+            f"{runner.updates_per_iteration} per iteration (replay ratio {runner.replay_ratio:g}); the active token "
+            f"slots only (of {runner.env.max_objects})")
 
 
 def fine_tuning_log_dir(path: str, train: TrainConfig, given: bool) -> TrainConfig:

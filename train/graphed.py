@@ -79,8 +79,6 @@ class GraphedUpdate:
 
     def capture(self, static: Batch, with_actor: bool):
         a = self.agent
-        if a.distributed.active:
-            raise ValueError("SACConfig.update_mode 'cuda_graph' is for one process; use 'eager' under torchrun")
         device = a.device
         before = {id(t): t.detach().clone() for t in self.learner_tensors()}
         rng = torch.cuda.get_rng_state(device)

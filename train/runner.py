@@ -166,6 +166,9 @@ class Runner:
         """The last :meth:`evaluate` table, logged (then cleared) by :meth:`log`."""
         self.best: dict | None = None
         """{"success", "curriculum", "iteration"} of the evaluation saved as ``best.pt``."""
+        if train.eval_objects > env.max_objects:
+            raise ValueError(f"TrainConfig.eval_objects {train.eval_objects} is more than the env's {env.max_objects} "
+                             f"object slots")
         self.updates_per_iteration, self.replay_ratio = update_budget(train, env.num_envs, agent.config.batch_size)
         """Updates per iteration and the replay ratio (draws per stored transition) they give."""
         self.force_limit = finger_force_limit(env.config)
@@ -180,6 +183,8 @@ class Runner:
         self._collect_stream = (torch.cuda.Stream(device=self.device)
                                 if train.overlap_collection and self.device.type == "cuda" else None)
         self.slots = env.max_objects
+        self.learned = False
+        """Whether this process has run an iteration's updates (a resumed run's replay starts empty)."""
         """Token slots the learner runs (:meth:`update_slots`): the first ones, holding every active
         slot of the observation acted on and of every stored transition."""
 
@@ -256,6 +261,7 @@ class Runner:
 
     def learn(self) -> dict[str, torch.Tensor]:
         """The iteration's ``updates_per_iteration`` updates; the last one's losses."""
+        self.learned = True
         for _ in range(self.updates_per_iteration):
             losses = self.update()
             if self.first_losses is None:
@@ -279,8 +285,9 @@ class Runner:
                 # The iteration before each log is timed phase by phase (two extra syncs per log).
                 timed = (self.iteration + 1) % cfg.log_every == 0
                 t0 = self._sync_time() if timed else 0.0
-                # Overlap from the second learning iteration: the first one captures or compiles the update.
-                if cfg.overlap_collection and self.agent.updates > 0:
+                # Overlap from this run's second learning iteration: the first one captures or compiles the
+                # update, and after a resume or --init-from the replay must refill first (warmup_steps).
+                if cfg.overlap_collection and self.learned:
                     obs, losses = self.collect_while_learning(obs)
                     if timed:
                         self.phase_seconds = (self._sync_time() - t0, None)
@@ -436,7 +443,7 @@ class Runner:
         for key, value in cur.items():
             scalars[f"curriculum/{key}"] = value
         scalars.update({"perf/env_steps_per_s": steps_per_s, "perf/updates_per_s": updates_per_s,
-                        "perf/replay_ratio": self.replay_ratio})
+                        "perf/replay_ratio": self.replay_ratio, "perf/slots": float(self.slots)})
         split = ""
         if self.phase_seconds is not None and self.phase_seconds[1] is None:  # overlapped: one number
             scalars["perf/overlapped_ms_per_iteration"] = 1e3 * self.phase_seconds[0]
@@ -467,7 +474,8 @@ class Runner:
             left = max(60 * self.train.max_minutes - self.train_seconds, 0)
             eta = f" | ETA {int(left // 60)}:{int(left % 60):02d}"
         print(f"it {self.iteration} | steps {self.env_steps:,} | {steps_per_s:,.0f} steps/s | {updates_per_s:.1f} upd/s"
-              f" (ratio {self.replay_ratio:.1f}: {self.updates_per_iteration}/it)"
+              f" (ratio {self.replay_ratio:.1f}: {self.updates_per_iteration}/it, {self.agent.update_mode},"
+              f" {self.slots}/{self.env.max_objects} slots)"
               f" | success {scalars['success/all']:.3f} ({int(done)} ep){evaluated} | gap {cur['table_gap']:.2f}"
               f" opp {cur['opposite_goal_prob']:.2f} obj {cur['object_count']:.2f}"
               f" | q {scalars.get('q/mean', float('nan')):.2f} alpha {scalars.get('alpha', float('nan')):.4f}{split}{eta}",

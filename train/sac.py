@@ -48,7 +48,7 @@ from .symmetry import Critic, Policy, build_networks
 REFERENCE_TARGET_ENTROPY = math.log(8.0)
 """The authors' reference code: target entropy +ln 8, with log α clamped to ``REFERENCE_LOG_ALPHA_CLAMP``."""
 REFERENCE_LOG_ALPHA_CLAMP = (-20.0, 2.0)
-UPDATE_MODES = ("eager", "cuda_graph")
+UPDATE_MODES = ("auto", "eager", "cuda_graph")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
@@ -81,9 +81,10 @@ class SACConfig:
     """torch.compile the networks (off on CPU; may change results, FastTD3 notes)."""
     compile_mode: str = "default"
     """torch.compile's mode when ``compile``: default, reduce-overhead (CUDA graphs of its own), ..."""
-    update_mode: str = "eager"
-    """eager, or cuda_graph: the update (losses, backward passes, Adam, α, Polyak) captured once and
-    replayed (:mod:`train.graphed`; needs a fixed batch shape and one process; on the CPU the same
+    update_mode: str = "auto"
+    """auto (:func:`resolve_update_mode`: cuda_graph on one CUDA device, else eager), eager, or
+    cuda_graph: the update (losses, backward passes, Adam, α, Polyak) captured once per slot count
+    and replayed (:mod:`train.graphed`; needs a fixed batch size and one process; on the CPU the same
     static-buffer path runs uncaptured)."""
     bf16: bool = False
     """bfloat16 autocast of the forward passes (CUDA only)."""
@@ -114,6 +115,25 @@ class SACConfig:
         for name in ("batch_size", "actor_every", "n_step"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SACConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+def resolve_update_mode(config: SACConfig, device: torch.device, distributed: bool) -> tuple[str, str]:
+    """(the update mode that runs, why) for ``config.update_mode`` on ``device``, under torchrun or not.
+
+    auto is the fastest exact mode measured (benchmarks/RESULTS.md): the CUDA graph on one CUDA
+    device; eager on the CPU (nothing to capture), under torchrun (the gradient all-reduce is not
+    captured) and with torch.compile's reduce-overhead mode (graphs of its own)."""
+    if config.update_mode == "cuda_graph" and distributed:
+        raise ValueError("SACConfig.update_mode 'cuda_graph' is for one process; use 'eager' or 'auto' under torchrun")
+    if config.update_mode != "auto":
+        return config.update_mode, "asked"
+    if device.type != "cuda":
+        return "eager", "auto: not on CUDA"
+    if distributed:
+        return "eager", "auto: torchrun"
+    if config.compile and config.compile_mode == "reduce-overhead":
+        return "eager", "auto: compile mode reduce-overhead makes CUDA graphs of its own"
+    return "cuda_graph", "auto: one CUDA device"
 
 
 def td_error_loss(q: torch.Tensor, target: torch.Tensor, huber_delta: float) -> torch.Tensor:
@@ -246,7 +266,8 @@ class SAC:
     """
 
     def __init__(self, config: SACConfig, network: NetworkConfig, device, relabel: RelabelConfig | None = None,
-                 task: TaskConfig | None = None, scene: SceneConfig | None = None):
+                 task: TaskConfig | None = None, scene: SceneConfig | None = None,
+                 distributed: Distributed | None = None):
         self.config, self.network_config = config, network
         self.relabel_config, self.task, self.scene = relabel or RelabelConfig(), task or TaskConfig(), scene or SceneConfig()
         self.device = torch.device(device)
@@ -270,13 +291,15 @@ class SAC:
         self.updates = 0
         self.guard = NonFiniteGuard(self)
         """Skips (undoes) non-finite updates and counts them."""
-        self.distributed = Distributed()
-        """Set by the trainer under ``torchrun``: gradients are averaged over its ranks."""
+        self.distributed = distributed or Distributed()
+        """Under ``torchrun``: gradients are averaged over its ranks."""
         self._policy, self._critic, self._target = self.policy, self.critic, self.target_critic
         if config.compile:
             self._policy, self._critic, self._target = (torch.compile(m, mode=config.compile_mode)
                                                         for m in (self.policy, self.critic, self.target_critic))
-        self._graphed = GraphedUpdate(self) if config.update_mode == "cuda_graph" else None
+        self.update_mode, self.update_mode_reason = resolve_update_mode(config, self.device, self.distributed.active)
+        """The update mode that runs (``SACConfig.update_mode`` resolved) and why."""
+        self._graphed = GraphedUpdate(self) if self.update_mode == "cuda_graph" else None
 
     def _autocast(self):
         enabled = self.config.bf16 and self.device.type == "cuda"
@@ -339,9 +362,20 @@ class SAC:
         next update overwrites).
         """
         with_actor = self.updates % self.config.actor_every == 0
-        out = self._update(batch, with_actor) if self._graphed is None else self._graphed(batch, with_actor)
+        out = self._update(batch, with_actor) if self._graphed is None else self._graphed_update(batch, with_actor)
         self.updates += 1
         return out
+
+    def _graphed_update(self, batch: Batch, with_actor: bool) -> dict[str, torch.Tensor]:
+        try:
+            return self._graphed(batch, with_actor)
+        except RuntimeError as e:  # a capture that fails (a kernel that cannot be captured, memory)
+            if self.config.update_mode != "auto":
+                raise
+            why = str(e).strip().split("\n")[0][:160]
+            print(f"warning: the CUDA graph capture failed ({why}); updates run eager from here", flush=True)
+            self._graphed, self.update_mode, self.update_mode_reason = None, "eager", "auto: capture failed"
+            return self._update(batch, with_actor)
 
     def _update(self, batch: Batch, with_actor: bool) -> dict[str, torch.Tensor]:
         cfg = self.config

@@ -1,0 +1,129 @@
+"""How the learner runs (issue 27 items 4-6): the auto update mode and its fallback, the refusals
+made before any env is built, an overlapped run that resumes, act()'s output owned by the caller,
+and the periodic evaluation at a fixed task while the curricula move."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tests.test_train_slots import SMALL, prefix_batch
+from tests.toy_runs import tiny_toy_runner
+from train import cli
+from train.distributed import Distributed
+from train.relabel import RelabelConfig
+from train.sac import SAC, SACConfig, resolve_update_mode
+
+CPU, CUDA = torch.device("cpu"), torch.device("cuda")
+
+
+def test_auto_picks_the_cuda_graph_on_one_cuda_device_only():
+    auto = SACConfig()
+    assert auto.update_mode == "auto"
+    assert resolve_update_mode(auto, CUDA, distributed=False)[0] == "cuda_graph"
+    assert resolve_update_mode(auto, CPU, distributed=False)[0] == "eager"
+    assert resolve_update_mode(auto, CUDA, distributed=True)[0] == "eager"
+    overhead = SACConfig(compile=True, compile_mode="reduce-overhead")
+    assert resolve_update_mode(overhead, CUDA, distributed=False) == (
+        "eager", "auto: compile mode reduce-overhead makes CUDA graphs of its own")
+    assert resolve_update_mode(SACConfig(update_mode="eager"), CUDA, distributed=False) == ("eager", "asked")
+    assert resolve_update_mode(SACConfig(update_mode="cuda_graph"), CPU, distributed=False) == ("cuda_graph", "asked")
+    with pytest.raises(ValueError, match="'cuda_graph' is for one process"):
+        resolve_update_mode(SACConfig(update_mode="cuda_graph"), CUDA, distributed=True)
+
+
+class FailingCapture:
+    def __call__(self, batch, with_actor):
+        raise RuntimeError("operation not permitted when stream is capturing\nmore detail")
+
+
+@pytest.mark.parametrize("mode", ["auto", "cuda_graph"])
+def test_a_failed_capture_falls_back_to_eager_under_auto_only(mode, capsys):
+    torch.manual_seed(0)
+    agent = SAC(SACConfig(batch_size=64, update_mode=mode), SMALL, "cpu")
+    agent._graphed, agent.update_mode = FailingCapture(), "cuda_graph"  # as on CUDA
+    batch = prefix_batch(0, 2)
+    if mode == "cuda_graph":
+        with pytest.raises(RuntimeError, match="stream is capturing"):
+            agent.update_batch(batch)
+        return
+    before = [p.detach().clone() for p in agent.critic.parameters()]
+    out = agent.update_batch(batch)
+    assert "capture failed (operation not permitted when stream is capturing); updates run eager" in capsys.readouterr().out
+    assert (agent.update_mode, agent._graphed, agent.updates) == ("eager", None, 1)
+    assert bool(out["nonfinite/ok"]) and any(not torch.equal(a, b) for a, b in zip(before, agent.critic.parameters()))
+
+
+def test_cuda_graph_under_torchrun_is_refused_before_the_env_is_built(tmp_path, monkeypatch):
+    built = []
+    monkeypatch.setattr(cli, "make_training_env", lambda *a: built.append(a))
+    configs = cli.build_configs(cli.parse_args(["--env", "toy", "--device", "cpu", "--update-mode", "cuda_graph",
+                                                "--log-dir", str(tmp_path)]))
+    with pytest.raises(ValueError, match="--update-mode cuda_graph is for one process"):
+        cli.build_runner(configs, Distributed(rank=0, world_size=2))
+    assert built == []
+
+
+def test_hiding_the_partner_arm_in_the_env_is_refused_under_symmetry(tmp_path):
+    yaml = tmp_path / "hide.yaml"
+    yaml.write_text("env: {task: {hide_partner_arm: true}}\n")
+    for symmetry in ("actor", "critic", "both"):
+        with pytest.raises(ValueError, match=f"hide_partner_arm needs --symmetry none \\(got {symmetry}\\)"):
+            cli.build_configs(cli.parse_args(["--config", str(yaml), "--symmetry", symmetry]))
+    configs = cli.build_configs(cli.parse_args(["--config", str(yaml), "--symmetry", "none"]))
+    assert configs["env"].task.hide_partner_arm
+
+
+def test_the_help_names_the_default_moved_rule(capsys):
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"({RelabelConfig().moved_rule}, default)" in text
+
+
+def test_act_returns_a_tensor_of_its_own():
+    agent = SAC(SACConfig(batch_size=64), SMALL, "cpu")
+    fixed = torch.zeros(4, 8)
+    agent._policy = lambda tokens, mask, deterministic=False: (fixed, torch.zeros(4))  # a graph's output buffer
+    action = agent.act(torch.zeros(4, 3, 24), torch.ones(4, 3))
+    fixed.fill_(1.0)  # the next replay overwrites it
+    assert torch.equal(action, torch.zeros(4, 8))
+
+
+def test_an_overlapped_run_resumes(tmp_path):
+    """After a resume the replay starts empty: overlap waits until it holds warmup_steps and one
+    learning iteration has run (it drew from the empty replay before)."""
+    first = tiny_toy_runner(tmp_path / "run", 4)
+    first.train = type(first.train)(**{**first.train.__dict__, "overlap_collection": True})
+    first.run()
+    resumed = tiny_toy_runner(tmp_path / "run", 8)
+    resumed.train = type(resumed.train)(**{**resumed.train.__dict__, "overlap_collection": True})
+    resumed.load(str(tmp_path / "run" / "checkpoint.pt"))
+    assert resumed.agent.updates > 0 and resumed.replay.added == 0
+    seen = []
+    update = resumed.update
+    resumed.update = lambda: seen.append(resumed.replay.added) or update()
+    resumed.run()
+    assert resumed.iteration == 8 and seen and min(seen) >= resumed.train.warmup_steps
+
+
+def test_the_periodic_evaluation_runs_at_the_fixed_task(tmp_path):
+    runner = tiny_toy_runner(tmp_path / "run", 1)
+    runner.train = type(runner.train)(**{**runner.train.__dict__, "eval_gap": 0.25, "eval_objects": 2})
+    seen = {}
+    from train import runner as runner_module
+
+    def first_episodes(env, policy, check_every):
+        seen["curriculum"] = env.curriculum.tolist()
+        return original(env, policy, check_every)
+
+    original = runner_module.first_episodes
+    runner_module.first_episodes, curriculum = first_episodes, runner.env.curriculum.clone()
+    try:
+        runner.evaluate()
+    finally:
+        runner_module.first_episodes = original
+    assert seen["curriculum"] == pytest.approx([0.25, float(curriculum[1]), 2.0])
+    assert torch.equal(runner.env.curriculum, curriculum), "the training curricula come back"
+    with pytest.raises(ValueError, match="TrainConfig.eval_gap must be in"):
+        type(runner.train)(eval_gap=1.5)
