@@ -44,9 +44,9 @@ FLAGS = {  # section -> {config field: flag}; the flag's argparse dest is its na
               "updates_per_iteration": "--updates-per-iteration",
               "replay_ratio": "--replay-ratio", "log_every": "--log-every",
               "checkpoint_minutes": "--checkpoint-minutes", "eval_every": "--eval-every",
-              "eval_objects": "--eval-objects", "eval_gap": "--eval-gap", "eval_opposite": "--eval-opposite",
+              "eval_objects": "--eval-objects", "demos": "--demos", "demo_refresh": "--demo-refresh", "eval_gap": "--eval-gap", "eval_opposite": "--eval-opposite",
               "max_nonfinite_streak": "--max-nonfinite-streak", "overlap_collection": "--overlap-collection"},
-    "sac": {"batch_size": "--batch-size", "compile": "--compile", "bf16": "--bf16", "tf32": "--tf32", "compile_mode": "--compile-mode",
+    "sac": {"batch_size": "--batch-size", "compile": "--compile", "bf16": "--bf16", "tf32": "--tf32", "demo_fraction": "--demo-fraction", "compile_mode": "--compile-mode",
             "fused_adam": "--fused-adam", "update_mode": "--update-mode", "target_entropy": "--target-entropy",
             "log_alpha_clamp": "--log-alpha-clamp"},
     "network": {"symmetry": "--symmetry"},
@@ -110,6 +110,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-gap", type=float, help="evaluate at this table gap [m] (default: the curriculum's)")
     p.add_argument("--eval-opposite", type=float, help="evaluate at this opposite-goal probability "
                    "(default: the curriculum's)")
+    p.add_argument("--demos", type=int, metavar="N", help="seed the learner with the scripted expert: N transitions "
+                   "collected in the training env before training (and on resume) into a demo replay (default 0: none)")
+    p.add_argument("--demo-fraction", type=float, metavar="F", help="with --demos: share of every batch from the "
+                   "demo replay (default 0.5)")
+    p.add_argument("--demo-refresh", type=int, metavar="K", help="with --demos: collect them again every K iterations, "
+                   "at the curricula of then (default 0: once)")
     p.add_argument("--checkpoint-minutes", type=float, help="minutes between checkpoints (default 10)")
     p.add_argument("--compile", action="store_true", default=None, help="torch.compile the networks")
     p.add_argument("--compile-mode", choices=COMPILE_MODES, help="torch.compile mode with --compile (default: default)")

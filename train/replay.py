@@ -133,6 +133,17 @@ class ReplayBuffer:
         self.head = (r + 1) % self.rows
         self.added += 1
 
+    def add_step(self, tokens, mask, action, result):
+        """Store one env step of every world: ``tokens``/``mask`` acted on (copies), ``action``, and
+        ``result`` as ``env.step`` returned it; s' of a finished world is its final observation (the
+        step's auto-reset already wrote the next episode's). Returns the next observation."""
+        obs, reward, terminated, truncated, info = result
+        done = (terminated | truncated).view(-1, 1, 1)
+        next_tokens = torch.where(done, info["final_observation"].tokens, obs.tokens)
+        self.add(tokens, mask, action, reward, next_tokens, terminated, truncated, info["end_reason"], info["table_gap"],
+                 cost=info.get("safety_cost"))
+        return obs
+
     def end_episodes(self):
         """Cut every world's running episode after its last stored step (before an ``env.reset()``
         outside the stored stream, e.g. evaluation): the next stored step starts a new episode."""

@@ -28,6 +28,8 @@ from bimanual_newton.config import finger_force_limit
 from bimanual_newton.contract import VecEnv
 
 from .checkpoint import check_resumable, provenance, read_checkpoint
+from .curricula import held_curricula
+from .demos import collect_demos, demo_replay, expert_for
 from .distributed import Distributed
 from .evaluation.rounds import first_episodes, stratum_table
 from .metrics import MetricsWriter
@@ -78,6 +80,14 @@ class TrainConfig:
     """Periodic evaluation at this table gap [m] (negative: the gap curriculum's current value)."""
     eval_opposite: float = -1.0
     """Periodic evaluation at this opposite-goal probability (negative: the curriculum's current value)."""
+    demos: int = 0
+    """Expert demonstrations (:mod:`train.demos`): before training (and after every resume) the
+    scripted expert stores at least this many transitions, in the training env at the current
+    curricula, into a demo replay of that size; ``SACConfig.demo_fraction`` of every batch comes
+    from it. 0: none (the paper's from-scratch recipe)."""
+    demo_refresh: int = 0
+    """With ``demos``: collect them again every this many iterations (the oldest replaced), so the
+    demonstrations follow the curricula as they move (0: once)."""
     torch_threads: int = 1
     """CPU threads for torch ops (1: no spin-waiting on a shared CPU; 0: torch's default)."""
     max_nonfinite_streak: int = 20
@@ -96,7 +106,7 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("max_minutes", "max_iterations", "updates_per_iteration", "warmup_steps", "checkpoint_minutes",
-                     "torch_threads", "eval_every", "max_nonfinite_streak"):
+                     "torch_threads", "eval_every", "max_nonfinite_streak", "demos", "demo_refresh"):
             if not 0 <= getattr(self, name) < math.inf:
                 raise ValueError(f"TrainConfig.{name} must be >= 0 and finite, got {getattr(self, name)}")
         if not 0 <= self.eval_objects <= 8:
@@ -182,6 +192,9 @@ class Runner:
         iteration, None) when it overlapped them."""
         self._collect_stream = (torch.cuda.Stream(device=self.device)
                                 if train.overlap_collection and self.device.type == "cuda" else None)
+        self.demos = demo_replay(train.demos, env, self.device) if train.demos > 0 else None
+        """The demo replay (``TrainConfig.demos``; None: none)."""
+        self._expert = None
         self.slots = env.max_objects
         self.learned = False
         """Whether this process has run an iteration's updates (a resumed run's replay starts empty)."""
@@ -229,15 +242,15 @@ class Runner:
         """Set :attr:`slots` to cover ``mask`` (about to be acted on and stored) and the replay: one
         host read per env step. The object curriculum starts at 1 block of 8, so this is most of the
         update's arithmetic saved while it climbs."""
-        self.slots = int(torch.maximum(self.replay.slot_extent, slot_extent(mask)).clamp(min=1))
+        extent = torch.maximum(self.replay.slot_extent, slot_extent(mask))
+        if self.demos is not None:
+            extent = torch.maximum(extent, self.demos.slot_extent)
+        self.slots = int(extent.clamp(min=1))
 
     def store(self, tokens, mask, action, result):
         """Store one step's transitions (``result``: what ``env.step`` returned); the next observation."""
-        obs, reward, terminated, truncated, info = result
-        done = (terminated | truncated).view(-1, 1, 1)
-        next_tokens = torch.where(done, info["final_observation"].tokens, obs.tokens)
-        self.replay.add(tokens, mask, action, reward, next_tokens, terminated, truncated, info["end_reason"],
-                        info["table_gap"], cost=info.get("safety_cost"))
+        obs = self.replay.add_step(tokens, mask, action, result)
+        info = result[4]
         if self.force_limit is not None:
             over = (info["pressing_force"] > self.force_limit).sum()
             self._safety_tally += torch.stack((self._world_count, over.float(), info["safety_cost"].sum()))
@@ -257,7 +270,14 @@ class Runner:
 
     def update(self) -> dict[str, torch.Tensor]:
         """One learner update from the replay (the algorithm makes its own batch: :meth:`SAC.update`)."""
-        return self.agent.update(self.replay, self.generator, slots=self.slots)
+        return self.agent.update(self.replay, self.generator, slots=self.slots, demos=self.demos)
+
+    def collect_demos(self) -> int:
+        """Fill the demo replay with the expert (:func:`train.demos.collect_demos`); env steps taken.
+        The caller resets the env afterwards."""
+        if self._expert is None:
+            self._expert = expert_for(self.env)
+        return collect_demos(self.env, self.demos, self._expert, self.train.demos, cut=self.replay)
 
     def learn(self) -> dict[str, torch.Tensor]:
         """The iteration's ``updates_per_iteration`` updates; the last one's losses."""
@@ -275,9 +295,11 @@ class Runner:
         if d.is_main:
             os.makedirs(cfg.log_dir, exist_ok=True)
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        obs = self.env.reset()
         d.broadcast_(self._shared_tensors())  # one starting point on every rank (a resume included)
         start = last_log = last_ckpt = time.perf_counter()
+        if self.demos is not None:  # a resumed run refills them too; their time is training time
+            self.collect_demos()
+        obs = self.env.reset()
         base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
         losses, scalars = {}, {}
         try:
@@ -300,6 +322,9 @@ class Runner:
                     if timed:
                         self.phase_seconds = (t1 - t0, self._sync_time() - t1)
                 self.iteration += 1
+                if self.demos is not None and cfg.demo_refresh > 0 and self.iteration % cfg.demo_refresh == 0:
+                    self.collect_demos()
+                    obs = self.env.reset()
                 if cfg.eval_every > 0 and self.iteration % cfg.eval_every == 0:
                     eval_start = time.perf_counter()
                     self.eval_table = self.evaluate()
@@ -341,20 +366,14 @@ class Runner:
         number of env steps it took.
         """
         env = self.env
-        kept = (env.episode_stats, env.curriculum_stats, env.curriculum)
-        saved = [t.clone() for t in kept]
         self.replay.end_episodes()
-        with torch.no_grad():
-            for i, value in self.eval_task().items():
-                env.curriculum[i] = value
 
         def policy(obs):
             return self.agent.act(obs.tokens, obs.object_mask, deterministic=True)
 
-        episodes = first_episodes(env, policy, check_every)
+        with held_curricula(env, self.eval_task()):
+            episodes = first_episodes(env, policy, check_every)
         self.eval_steps = episodes.steps
-        for t, s in zip(kept, saved):
-            t.copy_(s)
         return self.distributed.sum_(stratum_table(episodes, env.max_objects)).cpu()
 
     def eval_task(self) -> dict[int, float]:
@@ -458,6 +477,10 @@ class Runner:
             scalars["safety/over_force_share"] = over / max(steps, 1.0)
             scalars["safety/cost_per_step"] = cost / max(steps, 1.0)
             split += f" | force>{self.force_limit:g}N {scalars['safety/over_force_share']:.3f}"
+        if self.demos is not None:
+            scalars["demos/fraction"] = self.agent.demo_rows() / self.agent.config.batch_size
+            scalars["demos/stored"] = float(len(self.demos))
+            split += f" | demos {scalars['demos/fraction']:.2f} of each batch, {len(self.demos):,} stored"
         evaluated = ""
         if self.eval_table is not None:
             table, self.eval_table = self.eval_table, None

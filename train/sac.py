@@ -29,6 +29,7 @@ Run::
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -92,6 +93,9 @@ class SACConfig:
     """TF32 matmuls and convolutions on CUDA (torch's process-wide switch, set by the agent)."""
     fused_adam: bool = False
     """Fused Adam kernels (CUDA only)."""
+    demo_fraction: float = 0.5
+    """With a demo replay (``TrainConfig.demos``): this share of every batch's rows comes from it
+    (``round(fraction x batch_size)`` rows exactly), the rest from the online replay."""
 
     def __post_init__(self):
         for name, lo, hi in (("lr", 1e-7, 1.0), ("gamma", 0.0, 1.0), ("tau", 0.0, 1.0),
@@ -112,6 +116,8 @@ class SACConfig:
         if self.update_mode == "cuda_graph" and self.compile and self.compile_mode == "reduce-overhead":
             raise ValueError("SACConfig.compile_mode 'reduce-overhead' makes CUDA graphs of its own: it cannot run "
                              "inside update_mode 'cuda_graph'")
+        if not 0.0 <= self.demo_fraction <= 1.0:
+            raise ValueError(f"SACConfig.demo_fraction must be in [0, 1], got {self.demo_fraction}")
         for name in ("batch_size", "actor_every", "n_step"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SACConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -252,6 +258,17 @@ class NonFiniteGuard:
         return ok
 
 
+def concat_batches(first: Batch, second: Batch) -> Batch:
+    """The rows of ``first`` then ``second`` as one batch (a field None in both stays None)."""
+    values = {}
+    for f in dataclasses.fields(Batch):
+        a, b = getattr(first, f.name), getattr(second, f.name)
+        if (a is None) != (b is None):
+            raise ValueError(f"concat_batches: {f.name} is set in one part only")
+        values[f.name] = None if a is None else torch.cat((a, b))
+    return Batch(**values)
+
+
 class SAC:
     """Networks, target critic, optimisers and α; :meth:`update` is one step of Alg. 1: a batch from
     the replay (sampled, relabelled, n-step), then one gradient step on it (:meth:`update_batch`).
@@ -334,22 +351,37 @@ class SAC:
             torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
         optimizer.step()
 
-    def make_batch(self, replay: ReplayBuffer, generator: torch.Generator | None = None) -> Batch:
+    def make_batch(self, replay: ReplayBuffer, generator: torch.Generator | None = None,
+                   demos: ReplayBuffer | None = None) -> Batch:
         """The batch one update learns from: ``batch_size`` stored transitions, hindsight goals on
         ``relabel.fraction`` of them (rewards recomputed by the env's rule), then n-step returns with
-        their ``discount`` γ^k. No host sync (``replay.filled`` is a host int)."""
+        their ``discount`` γ^k. With ``demos`` (a demo replay), ``demo_rows`` of the rows come from it,
+        made by the same rule from their own replay; they follow the online rows. No host sync
+        (``replay.filled`` is a host int)."""
+        n_demo = self.demo_rows() if demos is not None else 0
+        batch = self._part(replay, self.config.batch_size - n_demo, generator)
+        if n_demo == 0:
+            return batch
+        return concat_batches(batch, self._part(demos, n_demo, generator))
+
+    def demo_rows(self) -> int:
+        """Rows of each batch drawn from the demo replay (when there is one)."""
+        return round(self.config.demo_fraction * self.config.batch_size)
+
+    def _part(self, replay: ReplayBuffer, rows: int, generator: torch.Generator | None) -> Batch:
         cfg = self.config
-        batch = replay.sample(cfg.batch_size, generator)
+        batch = replay.sample(rows, generator)
         batch = relabel(batch, replay, self.relabel_config, self.task, self.scene, generator)
         return n_step(batch, replay, cfg.n_step, cfg.gamma, self.task)
 
     def update(self, replay: ReplayBuffer, generator: torch.Generator | None = None,
-               slots: int | None = None) -> dict[str, torch.Tensor]:
-        """One update of Alg. 1 from ``replay``: :meth:`make_batch`, then :meth:`update_batch` on its
-        first ``slots`` token slots (None: all). Every stored row's active slots lie in the first
-        ``replay.slot_extent``, and inactive slots change no output, so any ``slots`` at or above
-        it gives the same update (up to float reassociation) for a fraction of the work."""
-        batch = self.make_batch(replay, generator)
+               slots: int | None = None, demos: ReplayBuffer | None = None) -> dict[str, torch.Tensor]:
+        """One update of Alg. 1 from ``replay`` (and ``demos``): :meth:`make_batch`, then
+        :meth:`update_batch` on its first ``slots`` token slots (None: all). Every stored row's active
+        slots lie in the first ``replay.slot_extent``, and inactive slots change no output, so any
+        ``slots`` at or above it gives the same update (up to float reassociation) for a fraction of
+        the work."""
+        batch = self.make_batch(replay, generator, demos)
         if slots is not None and slots < batch.mask.shape[-1]:
             self._check_slots(batch.mask, slots)
             batch = trim_slots(batch, slots)
