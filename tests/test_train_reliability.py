@@ -181,7 +181,7 @@ def test_sigterm_leaves_a_checkpoint_that_resumes_with_its_counters(tmp_path, ca
     runner = cli.main(toy_argv(tmp_path))  # no iteration limit: only the signal stops it
     killer.join()
     out = capsys.readouterr().out
-    assert out.startswith("CPU estimate: "), out
+    assert out.startswith("learner: eager updates (auto: not on CUDA)") and "\nCPU estimate: " in out, out
     n = runner.iteration
     assert n >= 3 and f"checkpoint {tmp_path / 'run' / 'checkpoint.pt'} at iteration {n}" in out
     saved = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)

@@ -480,7 +480,9 @@ class Runner:
         if self.demos is not None:
             scalars["demos/fraction"] = self.agent.demo_rows() / self.agent.config.batch_size
             scalars["demos/stored"] = float(len(self.demos))
-            split += f" | demos {scalars['demos/fraction']:.2f} of each batch, {len(self.demos):,} stored"
+            scalars["perf/online_replay_ratio"] = self.replay_ratio * (1.0 - scalars["demos/fraction"])
+            split += (f" | demos {scalars['demos/fraction']:.2f} of each batch (online ratio "
+                      f"{scalars['perf/online_replay_ratio']:.1f}), {len(self.demos):,} stored")
         evaluated = ""
         if self.eval_table is not None:
             table, self.eval_table = self.eval_table, None
