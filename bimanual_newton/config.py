@@ -333,23 +333,34 @@ class CurriculumConfig:
     """Object count step from 1 to 2. The object-count rule (reference configs os_gap_num, num_28; the
     fractional count is the chance of one more block): below 2 objects, += ``objects_first_step``
     (up to 2) when 1-object, 1-handover success > ``objects_first_threshold``; from 2 on,
-    += ``objects_step`` when the mean success over 0..``objects_max_handovers`` handovers at
-    n = floor(count) blocks > ``objects_threshold`` (at 2.501 the 2-block success decides; the step is
-    0.501 so that two steps make a whole block). The mean is over the per-handover-count success rates
-    of the bins (n, h <= objects_max_handovers), an empty bin counting as rate 0, as the reference's;
-    those bins together need ``min_episodes``."""
+    += ``objects_step`` when the mean success over the handover counts at n = floor(count) blocks
+    > ``objects_threshold`` (at 2.501 the 2-block success decides; the step is 0.501 so that two steps
+    make a whole block). The mean is over the per-handover-count success rates of the bins
+    (n, h <= ``objects_max_handovers``), weighted by ``objects_rule``; those bins together need
+    ``min_episodes``."""
     objects_first_threshold: float = 0.9
     """1 -> 2 advances when 1-object, 1-handover success exceeds this."""
     objects_step: float = 0.501
     """Object count step from 2 on."""
     objects_threshold: float = 0.7
     """Add objects (from 2 on) when the mean success at the current count exceeds this."""
-    objects_max_handovers: int = 2
-    """Handover counts 0..this enter the mean success at the current count."""
+    objects_rule: str = "capped"
+    """How the handover bins weigh in the count rule's mean. ``"capped"`` (ours): a bin weighs as its
+    episodes, at most ``objects_bin_episodes``; the frequent bins weigh alike (local and handover tasks
+    as one), a rare one as the few episodes it holds, an empty one not at all. ``"reference"``: every bin
+    alike, an empty one as rate 0; at opposite-goal 0.8 the 0-handover bin stays (nearly) empty from 6
+    blocks on (P = 0.2^n), so with ``objects_max_handovers=2`` (the reference's) even a perfect policy
+    waits for a rare draw there (README, "Reference task vs ours")."""
+    objects_bin_episodes: int = 20
+    """``objects_rule="capped"``: a handover bin's weight is its episode count up to this."""
+    objects_max_handovers: int | None = None
+    """Handover counts 0..this (at most n) enter the mean at the current count n; None: every count.
+    The reference's: 2 (with ``objects_rule="reference"``)."""
     min_episodes: int = 200
     """Episodes a statistic needs (since the last change) before its rule may fire."""
     gap_jitter: float = 0.01
-    """Each world's gap = curriculum gap + U(0, gap_jitter)."""
+    """Each world's gap = curriculum gap + U(0, gap_jitter), capped at ``gap_final`` (the reference
+    caps it at its final gap: at the curriculum's end every world has the final gap)."""
 
     def __post_init__(self):
         if self.mode not in ("success", "fixed"):
@@ -360,14 +371,20 @@ class CurriculumConfig:
         _check_range("CurriculumConfig", "opposite_final", self.opposite_final, self.opposite_initial, 1.0)
         _check_range("CurriculumConfig", "objects_initial", self.objects_initial, 1.0, 16.0)
         _check_range("CurriculumConfig", "objects_final", self.objects_final, self.objects_initial, 16.0)
-        if not 0 <= self.objects_max_handovers <= 16:
-            raise ValueError(f"CurriculumConfig.objects_max_handovers must be in [0, 16], got {self.objects_max_handovers}")
+        if self.objects_max_handovers is not None and not 0 <= self.objects_max_handovers <= 16:
+            raise ValueError(f"CurriculumConfig.objects_max_handovers must be None or in [0, 16], got "
+                             f"{self.objects_max_handovers}")
+        if self.objects_rule not in ("capped", "reference"):
+            raise ValueError(f"CurriculumConfig.objects_rule must be 'capped' or 'reference', got {self.objects_rule!r}")
+        if not 1 <= self.objects_bin_episodes <= 100000:
+            raise ValueError(f"CurriculumConfig.objects_bin_episodes must be in [1, 100000], got {self.objects_bin_episodes}")
         for name in ("gap_step", "opposite_step", "objects_step", "objects_first_step"):
             _check_range("CurriculumConfig", name, getattr(self, name), 1e-6, 16.0)
         for name in ("gap_threshold", "opposite_threshold", "objects_threshold", "objects_first_threshold"):
             _check_range("CurriculumConfig", name, getattr(self, name), 0.0, 1.0)
         if self.min_episodes < 1:
             raise ValueError(f"CurriculumConfig.min_episodes must be >= 1, got {self.min_episodes}")
+        _check_range("CurriculumConfig", "gap_jitter", self.gap_jitter, 0.0, 1.0)
 
     @classmethod
     def fixed(cls, gap: float, objects: int, opposite: float, **fields) -> CurriculumConfig:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import warp as wp
 
 from kernels.curriculum import (
-    CURRICULUM_GAP, CURRICULUM_NAMES, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, CurriculumRules, advance_curriculum,
+    CURRICULUM_GAP, CURRICULUM_NAMES, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, OBJECTS_RULES, CurriculumRules,
+    advance_curriculum,
 )
 
 from .config import CurriculumConfig
@@ -28,7 +29,9 @@ def curriculum_rules(config: CurriculumConfig) -> CurriculumRules:
     r.opposite_threshold = config.opposite_threshold
     r.objects_first_step, r.objects_first_threshold = config.objects_first_step, config.objects_first_threshold
     r.objects_step, r.objects_final = config.objects_step, config.objects_final
-    r.objects_max_handovers = config.objects_max_handovers
+    r.objects_max_handovers = -1 if config.objects_max_handovers is None else config.objects_max_handovers
+    r.objects_rule = OBJECTS_RULES.index(config.objects_rule)
+    r.objects_bin_episodes = float(config.objects_bin_episodes)
     r.objects_threshold = config.objects_threshold
     r.min_episodes = float(config.min_episodes)
     return r

@@ -130,11 +130,10 @@ def spaced_probabilities(extent: tuple[float, float], spacing: tuple[float, floa
 def spaced_table(config: EnvConfig, region: tuple[float, ...], spacing: tuple[float, float]) -> tuple[np.ndarray, tuple[float, float]]:
     """((X, K + 1) float32 P(m) rows, (first, last) x extent): :func:`spaced_probabilities` at the x
     extents the region takes over the curriculum's gaps (cut at the table edge, ``SceneConfig.region_cut``),
-    from gap_initial to gap_final + gap_jitter. Below the x spacing the x extent no longer matters."""
+    from gap_initial to gap_final (the jitter is capped there). Below the x spacing the x extent no longer matters."""
     scene, cur = config.scene, config.curriculum
     widest = scene.region_cut(cur.gap_initial, region[0], config.task.table_edge_margin)[1]
-    narrowest = scene.region_cut(max(cur.gap_final, cur.gap_initial) + cur.gap_jitter, region[0],
-                                 config.task.table_edge_margin)[1]
+    narrowest = scene.region_cut(cur.gap_final, region[0], config.task.table_edge_margin)[1]
     narrowest = max(narrowest, min(spacing[0], widest))
     rows = 1 if widest - narrowest < 1e-4 else 1 + max(1, math.ceil((widest - narrowest) / SPACED_EXTENT_STEP))
     extents = np.linspace(narrowest, widest, rows)
@@ -153,6 +152,7 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     p = EpisodeSampling()
     p.seed = config.seed
     p.gap_jitter = config.curriculum.gap_jitter
+    p.gap_final = config.curriculum.gap_final
     p.base_position_noise = task.base_position_noise
     p.base_yaw_noise = task.base_yaw_noise
     p.object_yaw_flip = 1 if task.object_yaw == "flip" else 0

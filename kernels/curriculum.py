@@ -62,6 +62,14 @@ def accumulate_episode_stats_kernel(
     wp.atomic_add(stats, n, h, 1, 1.0)
 
 
+OBJECTS_CAPPED = wp.constant(0)
+"""``CurriculumRules.objects_rule``: the mean over the handover bins weighted by their episodes, each
+weight capped at ``objects_bin_episodes`` (empty bins weigh nothing)."""
+OBJECTS_REFERENCE = wp.constant(1)
+"""``CurriculumRules.objects_rule``: the reference's plain mean over the handover bins, an empty bin as rate 0."""
+OBJECTS_RULES = ("capped", "reference")
+"""``CurriculumConfig.objects_rule`` names, in the order of the OBJECTS_* codes."""
+
 RATE_EPS = 1.0e-6
 """A success rate must exceed its threshold by more than this (float32 rounding of exact ties)."""
 
@@ -86,33 +94,48 @@ class CurriculumRules:
     objects_step: float
     objects_final: float
     objects_threshold: float
-    objects_max_handovers: int  # reference: handover counts 0..this enter the mean
+    objects_max_handovers: int  # handover counts 0..this enter the mean (-1: every count, 0..n)
+    objects_rule: int  # OBJECTS_CAPPED or OBJECTS_REFERENCE
+    objects_bin_episodes: float  # OBJECTS_CAPPED: a handover bin weighs as its episodes, up to this many
     min_episodes: float
 
 
 @wp.func
+def bin_weight(r: CurriculumRules, episodes: float) -> float:
+    """Weight of a handover bin holding ``episodes`` in the count rule's mean (see ``objects_rule``)."""
+    if r.objects_rule == OBJECTS_REFERENCE:
+        return 1.0  # the reference's: every bin alike, an empty one too (as rate 0)
+    # Frequent bins weigh alike (local and handover tasks as one), rare ones as the few episodes they
+    # hold, empty ones not at all: no bin that the opposite-goal rate leaves (nearly) empty can stall it.
+    return wp.min(episodes, r.objects_bin_episodes)
+
+
+@wp.func
 def advance_objects(r: CurriculumRules, objects: float, stats: wp.array3d[wp.float32]) -> float:
-    """The new object count (``objects`` when no rule fires): the reference's rule, see
-    ``CurriculumConfig.objects_first_step``."""
+    """The new object count (``objects`` when no rule fires); see ``CurriculumConfig.objects_first_step``
+    and ``objects_rule``."""
     K = stats.shape[0] - 1
     if objects < 2.0 - COUNT_EPS and K >= 1 and stats.shape[1] > 1:
         final = wp.min(2.0, r.objects_final)
         if rule_fires(stats[1, 1, 0], stats[1, 1, 1], r.min_episodes, r.objects_first_threshold, objects, final):
             return wp.min(objects + r.objects_first_step, final)
         return objects
-    # The gate is the floor of the count (at 2.501, the 2-block episodes decide), and every handover
-    # count 0..H enters the mean, an empty one as rate 0: both as the reference's rule.
+    # The gate is the floor of the count (at 2.501, the 2-block episodes decide), as the reference's.
     n = wp.clamp(int(wp.floor(objects + COUNT_EPS)), 0, K)
+    last = wp.min(n, stats.shape[1] - 1)
+    if r.objects_max_handovers >= 0:
+        last = wp.min(last, r.objects_max_handovers)
     rate_sum = float(0.0)
-    bins = float(0.0)
+    weights = float(0.0)
     episodes = float(0.0)
-    for h in range(wp.min(r.objects_max_handovers, stats.shape[1] - 1) + 1):
+    for h in range(last + 1):
         e = stats[n, h, 1]
+        weight = bin_weight(r, e)
         if e > 0.0:
-            rate_sum += stats[n, h, 0] / e
+            rate_sum += weight * stats[n, h, 0] / e
             episodes += e
-        bins += 1.0
-    mean = rate_sum / wp.max(bins, 1.0)
+        weights += weight
+    mean = rate_sum / wp.max(weights, 1.0e-6)
     if rule_fires(mean, 1.0, 1.0, r.objects_threshold, objects, r.objects_final) and episodes >= r.min_episodes:
         return wp.min(objects + r.objects_step, r.objects_final)
     return objects
@@ -129,7 +152,7 @@ def advance_curriculum_kernel(
 
     Opposite-goal probability += step when 1-object, 0-handover success > its threshold;
     gap += step when 2-object, 1-handover success > its threshold; object count by
-    the reference's rule (:func:`advance_objects`). "Success > threshold" means the rate exceeds
+    :func:`advance_objects`. "Success > threshold" means the rate exceeds
     it by more than ``RATE_EPS``. Each rule needs ``min_episodes`` episodes in its statistic; values
     are clamped to their final values, and a value at its final value never fires.
     """

@@ -45,7 +45,8 @@ class EpisodeSampling:
     """What an episode is drawn from; built once from the configs (``bimanual_newton.episodes``)."""
 
     seed: int  # world w's k-th episode draws from wp.rand_init(seed, k * N + w)
-    gap_jitter: float  # each world's gap = curriculum gap + U(0, gap_jitter) [m]
+    gap_jitter: float  # each world's gap = curriculum gap + U(0, gap_jitter), capped at gap_final [m]
+    gap_final: float  # the jitter never takes a gap past this (a larger curriculum gap stays as it is) [m]
     base_position_noise: float  # base offset (forward, left) uniform in +-this [m]
     base_yaw_noise: float  # [rad]
     object_yaw_flip: int  # 1: block yaw 0 or pi; 0: uniform in +-object_yaw_noise
@@ -103,7 +104,8 @@ def draw_world_layout(state: wp.uint32, p: EpisodeSampling, curriculum_gap: floa
     """(gap [m], arm 0's base offset, arm 1's (forward, left [m], yaw [rad]), state): the gap jitter,
     then each arm's base offset."""
     s = state
-    gap = curriculum_gap + p.gap_jitter * wp.randf(s)
+    # Capped at the final gap as the reference's: a curriculum at its end runs at exactly that gap.
+    gap = wp.min(curriculum_gap + p.gap_jitter * wp.randf(s), wp.max(p.gap_final, curriculum_gap))
     forward = symmetric(wp.randf(s), p.base_position_noise)
     left = symmetric(wp.randf(s), p.base_position_noise)
     base0 = wp.vec3(forward, left, symmetric(wp.randf(s), p.base_yaw_noise))

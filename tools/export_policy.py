@@ -72,14 +72,11 @@ def load_actor(checkpoint: str) -> tuple[ExportedActor, dict]:
 
     ValueError (one line) for a file that is no SAC checkpoint. A toy-env checkpoint (``--env toy``)
     keeps the scene and ``ActionConfig`` sections but no ``SimConfig``: the default control period is used."""
-    from train.checkpoint import upgrade_configs
+    from train.checkpoint import load_checkpoint_file, upgrade_configs
     from train.policy import policy_from_state
 
-    try:
-        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is one message
-        raise ValueError(f"CHECKPOINT {checkpoint}: not readable by torch.load ({type(e).__name__})") from None
-    if not isinstance(state, dict) or "configs" not in state or "agent" not in state:
+    state = load_checkpoint_file(checkpoint, "cpu")  # CheckpointError (a ValueError): one line
+    if "configs" not in state or "agent" not in state:
         raise ValueError(f"CHECKPOINT {checkpoint}: not a train.sac checkpoint (no configs / agent)")
     if state.get("algorithm", "sac") != "sac":
         raise ValueError(f"CHECKPOINT {checkpoint}: algorithm {state['algorithm']!r}, only SAC actors export")

@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import pickle
+import re
 import subprocess
 from importlib import metadata
 
@@ -32,16 +34,34 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be read or resumed, with the reason in one line."""
 
 
-def read_checkpoint(path: str, device="cpu") -> dict:
-    """The checkpoint at ``path`` as saved, or :class:`CheckpointError` saying why it is not one."""
+def load_checkpoint_file(path: str, device="cpu") -> dict:
+    """The dict saved at ``path``, read with ``torch.load(weights_only=True)``: tensors and plain
+    data only, so a shared checkpoint cannot run code on load. :class:`CheckpointError` (one line)
+    for a missing file, one that is no checkpoint, and one whose pickle asks for anything else."""
     if not os.path.isfile(path):
         raise CheckpointError(f"checkpoint {path}: no such file")
     try:
-        state = torch.load(path, map_location=device, weights_only=False)
-    except Exception as e:  # truncated zip, foreign pickle, ...: torch raises many kinds
+        state = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as e:
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+        if found:
+            raise CheckpointError(f"checkpoint {path} asks for {found.group(1)}, not tensors and plain data; not "
+                                  f"loaded (a checkpoint's pickle could run code)") from None
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({os.path.getsize(path)} bytes; not a "
+                              f"torch checkpoint)") from None
+    except Exception as e:  # truncated zip, foreign file, ...: torch raises many kinds
         reason = " ".join(str(e).split())[:200] or type(e).__name__
         raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({os.path.getsize(path)} bytes; torch.load: "
                               f"{reason})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path}: not a checkpoint (a {type(state).__name__}, not a dict)")
+    return state
+
+
+def read_checkpoint(path: str, device="cpu") -> dict:
+    """The train.sac checkpoint at ``path`` as saved (configs upgraded), or :class:`CheckpointError`
+    saying why it is not one (:func:`load_checkpoint_file`)."""
+    state = load_checkpoint_file(path, device)
     missing = [k for k in REQUIRED_KEYS if not isinstance(state, dict) or k not in state]
     if missing:
         raise CheckpointError(f"checkpoint {path} is not a train.sac checkpoint: it has no {', '.join(missing)}")

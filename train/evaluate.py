@@ -37,17 +37,19 @@ from pathlib import Path
 import torch
 
 from bimanual_newton import EnvConfig, make_env
+from bimanual_newton.cli import one_line_errors
 from bimanual_newton.cli import add_common_args, add_scene_args, add_sim_args, configure_warp, scene_config, sim_config
 from bimanual_newton.expert import ScriptedExpert
 from scenes.scene import SceneConfig
 
-from .checkpoint import upgrade_configs
+from .checkpoint import load_checkpoint_file, upgrade_configs
 from .evaluation.clips import pick_clips, recorded_bodies, save_clips
 from .evaluation.plots import plot_tables
 from .evaluation.strata import Counts, evaluate_strata
 from .evaluation.tables import load_paper, summarize, write_json, write_tables
 from .policy import policy_from_state
 
+PROG = "python -m train.evaluate"
 PPO_MODULE = "train.ppo"
 """Reads checkpoints with ``"algorithm": "ppo"``: ``ppo_policy_from_state(state, device, path) -> policy(obs)``."""
 
@@ -56,9 +58,7 @@ def read_evaluated_checkpoint(path: str) -> tuple[dict, dict | None]:
     """(the checkpoint read once onto the CPU, its env config as plain data or None), checked for what
     :func:`checkpoint_policy` needs: a known ``"algorithm"`` (absent: SAC), an importable PPO reader,
     a sim-env run."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: not a checkpoint (a {type(state).__name__}, not a dict)")
+    state = load_checkpoint_file(path, "cpu")
     algorithm = state.get("algorithm", "sac")
     if algorithm == "sac":
         upgrade_configs(state.get("configs") or {})
@@ -166,6 +166,8 @@ def main(argv: list[str] | None = None, on_round: Callable | None = None) -> Rep
     """Run the evaluation; ``on_round(group, name, blocks, handovers, round)`` sees every round (tests)."""
     args = parse_args(argv)
     configure_warp(args)
+    with one_line_errors(PROG):  # every checkpoint checked before any env is built: one line, exit 2
+        checked = {name: read_evaluated_checkpoint(name) for name in dict.fromkeys(args.checkpoints + args.phasic)}
     jobs = [("expert", "expert")] * args.expert + [("ours", c) for c in args.checkpoints] + [("phasic", c) for c in args.phasic]
     envs: dict[str, object] = {}
     counts: dict[str, dict[str, Counts]] = {}
@@ -175,7 +177,7 @@ def main(argv: list[str] | None = None, on_round: Callable | None = None) -> Rep
         if group == "expert":
             base = EnvConfig(sim=sim_config(args), scene=scene_config(args))
         else:
-            state, data = read_evaluated_checkpoint(name)
+            state, data = checked[name]
             base = EnvConfig.from_dict(data) if data is not None else EnvConfig()
         if args.safety:
             base = dataclasses.replace(base, safety=dataclasses.replace(base.safety, enabled=True))

@@ -48,6 +48,7 @@ from bimanual_newton.env import Observation
 from bimanual_newton.spaces import ACTION_DIM, policy_dim
 from bimanual_newton.vecenv import OBS_GROUPS
 
+from .checkpoint import load_checkpoint_file
 from .metrics import MetricsWriter, success_scalars
 from .ppo_env import PPOVecEnv, ShapingConfig
 
@@ -279,11 +280,10 @@ class PPOTrainer:
         os.replace(tmp, path)  # a crash mid-write never leaves a half checkpoint
         return path
 
-    def load(self, path: str):
-        """Continue from a checkpoint: networks, optimiser, learning rate, curriculum, counters, RNG."""
-        state = torch.load(path, map_location=self.device, weights_only=False)
-        if state.get("algorithm") != ALGORITHM:
-            raise ValueError(f"{path} is not a train.ppo checkpoint (algorithm {state.get('algorithm')!r})")
+    def load(self, path: str, state: dict | None = None):
+        """Continue from a checkpoint (``state``: it, already read by :func:`read_ppo_checkpoint`):
+        networks, optimiser, learning rate, curriculum, counters, RNG."""
+        state = state if state is not None else read_ppo_checkpoint(path, self.device)
         self.runner.alg.load(state["rsl_rl"], None, strict=True)
         c = state["counters"]
         self.iteration, self.env_steps, self.train_seconds = c["iteration"], c["env_steps"], c["train_seconds"]
@@ -295,12 +295,21 @@ class PPOTrainer:
             torch.cuda.set_rng_state_all([s.cpu() for s in state["rng"]["cuda"]])
 
 
+def read_ppo_checkpoint(path: str, device="cpu") -> dict:
+    """A train.ppo checkpoint read safely (:func:`train.checkpoint.load_checkpoint_file`); ValueError
+    (one line) for one of another algorithm."""
+    state = load_checkpoint_file(path, device)
+    if state.get("algorithm") != ALGORITHM:
+        raise ValueError(f"{path} is not a train.ppo checkpoint (algorithm {state.get('algorithm')!r})")
+    return state
+
+
 def load_ppo_policy(path: str, device: str | torch.device = "cpu") -> Callable[[Observation], torch.Tensor]:
     """A train.ppo checkpoint's actor as ``policy(obs) -> (N, 8)`` actions in [-1, 1].
 
     Deterministic: the Gaussian's mean (after the stored observation normaliser), clipped to
     [-1, 1] as the env clips. Rebuilt from the checkpoint's configs, so it needs no trainer."""
-    return ppo_policy_from_state(torch.load(path, map_location=device, weights_only=False), device, path)
+    return ppo_policy_from_state(load_checkpoint_file(path, device), device, path)
 
 
 def ppo_policy_from_state(state: dict, device: str | torch.device = "cpu",
@@ -376,12 +385,13 @@ def main(argv=None) -> PPOTrainer:
     args = parse_args(argv)
     try:
         configs = build_configs(args)
+        resume = read_ppo_checkpoint(args.resume) if args.resume else None  # before the env is built
     except (ValueError, TypeError) as e:
         print(f"python -m train.ppo: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     trainer = PPOTrainer(configs)
     if args.resume:
-        trainer.load(args.resume)
+        trainer.load(args.resume, resume)
         print(f"resumed {args.resume} at iteration {trainer.iteration}, {trainer.env_steps:,} env steps", flush=True)
     trainer.run()
     print(f"checkpoint {os.path.join(trainer.train.log_dir, CHECKPOINT_NAME)} at iteration {trainer.iteration}",
