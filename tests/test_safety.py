@@ -170,7 +170,7 @@ def test_relabelled_and_n_step_rewards_keep_the_stored_cost():
 
 
 SIM_YAML = ("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
-            "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, log_every: 1}\n"
+            "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, update_ramp: 0, log_every: 1}\n"
             "env: {scene: {max_objects: 2}, curriculum: {mode: fixed, objects_initial: 1.0, objects_final: 1.0}}\n")
 """The real env on 2 CPU worlds, a tiny learner, a log line per iteration."""
 

@@ -127,3 +127,57 @@ def test_the_periodic_evaluation_runs_at_the_fixed_task(tmp_path):
     assert torch.equal(runner.env.curriculum, curriculum), "the training curricula come back"
     with pytest.raises(ValueError, match="TrainConfig.eval_gap must be in"):
         type(runner.train)(eval_gap=1.5)
+
+
+RAMP_YAML = ("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
+             "sac: {batch_size: 32}\nreplay: {capacity: 160}\n"
+             "train: {warmup_steps: 2, update_ramp: 0.5, updates_per_iteration: 4, log_every: 50}\n"
+             "toy: {scene: {max_objects: 2}}\n")
+"""8 worlds, a 20-row replay: the ramp ends at 10 rows (0.5 of it)."""
+
+
+def ramp_runner(log_dir, iterations, *flags):
+    yaml = f"{log_dir}.yaml"
+    with open(yaml, "w") as f:
+        f.write(RAMP_YAML)
+    return cli.build_runner(cli.build_configs(cli.parse_args(
+        ["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", str(iterations), "--log-dir",
+         str(log_dir), "--config", yaml, *flags])))
+
+
+def expected_updates(fills: list[int], per_iteration: int = 4, ramp_rows: int = 10) -> list[int]:
+    """The rule by hand, in exact fractions: an iteration owes per_iteration x min(1, fill / ramp_rows)."""
+    from fractions import Fraction
+
+    credit, out = Fraction(0), []
+    for fill in fills:
+        credit += per_iteration * min(Fraction(1), Fraction(fill, ramp_rows))
+        out.append(int(credit))
+        credit -= int(credit)
+    return out
+
+
+@pytest.mark.parametrize("flags", [(), ("--overlap-collection",)])
+def test_updates_grow_with_the_replays_fill_after_a_start_and_a_resume(tmp_path, flags):
+    """Each learning iteration's updates equal the rule applied to the replay's fill at that moment
+    (computed here in exact fractions), from a start and again from a resume (empty replay), with the
+    env stepped before or beside the updates."""
+    def record(runner):
+        fills, ran = [], []
+        update, due = runner.update, runner.updates_due
+        runner.update = lambda: ran.append(runner.replay.filled) or update()
+        runner.updates_due = lambda: fills.append(runner.replay.filled) or due()
+        return fills, ran
+
+    first = ramp_runner(tmp_path / "run", 14, *flags)
+    start = record(first)
+    first.run()
+    resumed = ramp_runner(tmp_path / "run", 28, *flags)
+    resumed.load(str(tmp_path / "run" / "checkpoint.pt"))
+    after_resume = record(resumed)
+    resumed.run()
+    for fills, ran in (start, after_resume):
+        assert fills[0] == 2, "learning starts at warmup_steps rows (the replay is refilled after a resume)"
+        expected = expected_updates(fills)
+        assert ran == [fill for fill, n in zip(fills, expected) for _ in range(n)], (fills, expected)
+        assert expected[0] == 0 and expected[-1] == 4 and sum(expected) < 4 * len(fills)

@@ -17,7 +17,7 @@ TINY_YAML = """
 network: {width: 16, heads: 2, layers: 1, feedforward: 32, head_hidden: 16}
 sac: {batch_size: 32}
 replay: {capacity: 2048}
-train: {warmup_steps: 2}
+train: {warmup_steps: 2, update_ramp: 0}
 toy: {scene: {max_objects: 2}}
 """
 

@@ -58,7 +58,7 @@ TOY_YAML = """
 network: {width: 32, heads: 2, layers: 1, feedforward: 64, head_hidden: 32}
 sac: {batch_size: 64}
 replay: {capacity: 4096}
-train: {warmup_steps: 2}
+train: {warmup_steps: 2, update_ramp: 0}
 toy: {scene: {max_objects: 2}}
 """
 

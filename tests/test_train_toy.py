@@ -166,7 +166,7 @@ def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
 
     yaml = tmp_path / "toy.yaml"
     yaml.write_text("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
-                    "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, log_every: 1, eval_every: 2}\n"
+                    "sac: {batch_size: 32}\nreplay: {capacity: 4096}\ntrain: {warmup_steps: 2, update_ramp: 0, log_every: 1, eval_every: 2}\n"
                     "toy: {scene: {max_objects: 2}}\n")
     args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "32", "--max-iterations", "4",
                        "--log-dir", str(tmp_path), "--config", str(yaml)])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 TINY_TOY_YAML = ("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
                  "sac: {batch_size: 32}\nreplay: {capacity: 4096}\n"
-                 "train: {warmup_steps: 2, log_every: 2}\ntoy: {scene: {max_objects: 2}}\n")
+                 "train: {warmup_steps: 2, update_ramp: 0, log_every: 2}\ntoy: {scene: {max_objects: 2}}\n")
 """A small network and replay, 8 worlds, a log line every 2 iterations (8 x 2 env steps)."""
 
 

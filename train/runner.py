@@ -67,6 +67,11 @@ class TrainConfig:
     """Gradient updates per iteration; 0: from ``replay_ratio``."""
     warmup_steps: int = 10
     """Env steps stored before the first update (also after a resume: the replay starts empty)."""
+    update_ramp: float = 0.25
+    """No cold start: until the replay holds this share of its rows, an iteration runs only
+    ``fill / update_ramp`` of its updates (the fraction carried over, so the count is exact on
+    average), so early transitions are not drawn far more often than later ones (also after a
+    resume: the replay starts empty). 0: every update from ``warmup_steps`` on."""
     log_every: int = 50
     """Iterations between host reads: progress line, TensorBoard scalars."""
     checkpoint_minutes: float = 10.0
@@ -116,6 +121,8 @@ class TrainConfig:
         if not (self.eval_opposite < 0.0 or 0.0 <= self.eval_opposite <= 1.0):
             raise ValueError(f"TrainConfig.eval_opposite must be in [0, 1] (negative: the curriculum's), "
                              f"got {self.eval_opposite}")
+        if not 0.0 <= self.update_ramp <= 1.0:
+            raise ValueError(f"TrainConfig.update_ramp must be in [0, 1] (a share of the replay), got {self.update_ramp}")
         if not 0.0 < self.replay_ratio <= 1e6:
             raise ValueError(f"TrainConfig.replay_ratio must be in (0, 1e6], got {self.replay_ratio}")
         if self.overlap_collection and self.steps_per_iteration != 1:
@@ -197,6 +204,8 @@ class Runner:
         self._expert = None
         self.slots = env.max_objects
         self.learned = False
+        self._update_credit = 0.0
+        self._losses: dict[str, torch.Tensor] = {}
         """Whether this process has run an iteration's updates (a resumed run's replay starts empty)."""
         """Token slots the learner runs (:meth:`update_slots`): the first ones, holding every active
         slot of the observation acted on and of every stored transition."""
@@ -279,14 +288,25 @@ class Runner:
             self._expert = expert_for(self.env)
         return collect_demos(self.env, self.demos, self._expert, self.train.demos, cut=self.replay)
 
+    def updates_due(self) -> int:
+        """This iteration's updates: ``updates_per_iteration`` scaled by the replay's fill until it
+        holds ``TrainConfig.update_ramp`` of its rows (see there), the fraction carried over."""
+        ramp = self.train.update_ramp
+        scale = 1.0 if ramp <= 0.0 else min(1.0, self.replay.filled / (ramp * self.replay.rows))
+        self._update_credit += self.updates_per_iteration * scale
+        due = int(self._update_credit + 1e-9)
+        self._update_credit -= due
+        return due
+
     def learn(self) -> dict[str, torch.Tensor]:
-        """The iteration's ``updates_per_iteration`` updates; the last one's losses."""
+        """The iteration's updates (:meth:`updates_due`); the last one's losses (the previous
+        iteration's when none ran)."""
         self.learned = True
-        for _ in range(self.updates_per_iteration):
-            losses = self.update()
+        for _ in range(self.updates_due()):
+            self._losses = self.update()
             if self.first_losses is None:
-                self.first_losses = {k: float(v) for k, v in losses.items()}
-        return losses
+                self.first_losses = {k: float(v) for k, v in self._losses.items()}
+        return self._losses
 
     def run(self) -> dict:
         """Train; returns the last logged scalars."""
