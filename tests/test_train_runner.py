@@ -213,3 +213,10 @@ def test_resume_restores_every_piece_of_learner_state(tmp_path):
         sa, sb = getattr(a, name).state_dict()["state"], getattr(b, name).state_dict()["state"]
         for i in sa:
             assert torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]), f"{name} moments"
+
+
+def test_the_update_count_rounds_to_nearest_not_up():
+    # 10 x 1000 / 4096 = 2.44: 2 updates (ceil would give 3); 0.6 x 4096 / 4096 rounds to 1.
+    assert updates_for_ratio(10.0, 1000, 4096) == 2
+    assert updates_for_ratio(0.6, 4096, 4096) == 1
+    assert updates_for_ratio(2.6, 4096, 4096) == 3

@@ -163,3 +163,22 @@ def test_log_alpha_clamp_and_the_reference_entropy_option():
         SACConfig(log_alpha_clamp=(2.0, -20.0))
     with pytest.raises(ValueError, match="SACConfig.target_entropy must be in"):
         SACConfig(target_entropy=float("nan"))
+
+
+def test_an_n_step_target_discounts_by_its_own_gamma_to_the_k():
+    """batch.discount (γ^k of a k-step return) replaces γ in the target, row by row:
+    y = r + γ^k (min Q' - α log π); with γ instead the rows would agree (-2.35, 0.15)."""
+    batch = batch_of_two()
+    batch.discount = torch.tensor([GAMMA**3, GAMMA**2])
+    y = critic_target(batch, FakePolicy(), FakeCritic(*TARGET), torch.tensor(ALPHA), GAMMA)
+    # (-1 + 0.125 (-3 + 0.3), -0.5 + 0.25 (1 + 0.3)) = (-1.3375, -0.175)
+    assert y.tolist() == pytest.approx([-1.3375, -0.175])
+
+
+def test_the_actor_loss_carries_the_entropy_gradient():
+    """Eq. 2's α log π term reaches the actor's parameters (a detached log π would leave only the
+    critic's part): with a critic that ignores the action, the gradient is exactly α d(log π)/dw = α."""
+    policy = FakePolicy()
+    loss, _ = actor_loss(batch_of_two().tokens, torch.ones(2, 1), policy, FakeCritic(*ONLINE), torch.tensor(ALPHA))
+    loss.backward()
+    assert policy.w.grad is not None and float(policy.w.grad) == pytest.approx(ALPHA)
