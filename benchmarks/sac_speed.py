@@ -16,6 +16,7 @@ host sync in either shows up as ``host_syncs``. One JSON line per variant.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import time
 
@@ -133,6 +134,10 @@ def main(argv=None):
     for active in args.active:
         for name in args.variants:
             torch.manual_seed(0)
+            gc.collect()  # the last variant's runner (replay, graph pool) must not stay on the card
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
+                torch.cuda.reset_peak_memory_stats()
             try:
                 row = time_variant(name, active, args)
             except Exception as e:  # one failing option must not hide the others' numbers

@@ -176,9 +176,15 @@ class TaskConfig:
     success_distance: float = 0.05
     """d_eps: an object is at its goal when closer than this."""
     steps_per_object: int = 100
-    """Episode length = steps_per_object * number of active objects (control steps)."""
+    """Time limit = steps_per_object * number of active objects (control steps); see ``time_limit_per_slot``."""
+    time_limit_per_slot: bool = False
+    """True: the time limit is steps_per_object * object slots (``SceneConfig.max_objects``), the
+    reference's (800 steps even for 2 blocks); compare episode lengths with the paper's this way.
+    False (ours): per block in play, as long as the task needs."""
     steps_after_success: int = 5
-    """The episode ends (terminated) this many steps after every object reached its goal."""
+    """The episode ends (terminated) on the steps_after_success-th consecutive step with every object at
+    its goal (reference extra_steps 5: at the goal from step t, it ends on step t + 4); 0 and 1 end it on
+    the first."""
     idle_steps: int = 25
     """Truncate once every block has been idle for more than this many control steps: it moved
     less than ``idle_motion`` in each and was not at its goal (reference max_ag_unmoved_steps)."""
@@ -307,6 +313,10 @@ class TaskConfig:
         _check_range("TaskConfig", "object_yaw_noise", self.object_yaw_noise, 0.0, 3.1416)
 
 
+OBJECTS_RULES = ("capped", "reference")
+"""``CurriculumConfig.objects_rule`` names, in the order of ``kernels.curriculum`` OBJECTS_* codes."""
+
+
 @dataclass(frozen=True)
 class CurriculumConfig:
     """Curricula on table gap, opposite-goal probability and object count (advance on success).
@@ -374,8 +384,8 @@ class CurriculumConfig:
         if self.objects_max_handovers is not None and not 0 <= self.objects_max_handovers <= 16:
             raise ValueError(f"CurriculumConfig.objects_max_handovers must be None or in [0, 16], got "
                              f"{self.objects_max_handovers}")
-        if self.objects_rule not in ("capped", "reference"):
-            raise ValueError(f"CurriculumConfig.objects_rule must be 'capped' or 'reference', got {self.objects_rule!r}")
+        if self.objects_rule not in OBJECTS_RULES:
+            raise ValueError(f"CurriculumConfig.objects_rule must be one of {OBJECTS_RULES}, got {self.objects_rule!r}")
         if not 1 <= self.objects_bin_episodes <= 100000:
             raise ValueError(f"CurriculumConfig.objects_bin_episodes must be in [1, 100000], got {self.objects_bin_episodes}")
         for name in ("gap_step", "opposite_step", "objects_step", "objects_first_step"):

@@ -5,11 +5,10 @@ from __future__ import annotations
 import warp as wp
 
 from kernels.curriculum import (
-    CURRICULUM_GAP, CURRICULUM_NAMES, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, OBJECTS_RULES, CurriculumRules,
-    advance_curriculum,
+    CURRICULUM_GAP, CURRICULUM_NAMES, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, CurriculumRules, advance_curriculum,
 )
 
-from .config import CurriculumConfig
+from .config import OBJECTS_RULES, CurriculumConfig
 
 
 def initial_curriculum(config: CurriculumConfig, device=None) -> wp.array:

@@ -57,7 +57,8 @@ class BimanualEnv:
         self.ik = ArmIK(self.sim, cfg.ik)
         self.max_objects = k = cfg.scene.max_objects
         self.num_actions = spaces.ACTION_DIM
-        self.max_episode_length = cfg.task.steps_per_object * int(cfg.curriculum.objects_final)
+        limit_objects = k if cfg.task.time_limit_per_slot else int(cfg.curriculum.objects_final)
+        self.max_episode_length = cfg.task.steps_per_object * limit_objects
         dev = self.sim.device
 
         self.episode = EpisodeState.allocate(n, k, dev)
@@ -213,7 +214,7 @@ class BimanualEnv:
             success_distance=t.success_distance, steps_per_object=t.steps_per_object,
             steps_after_success=t.steps_after_success, idle_steps=t.idle_steps, idle_motion=t.idle_motion,
             early_end_start=t.early_end_start, fall_z=top - t.fall_height,
-            table_hit_z=top + PAD_HALF_HEIGHT + t.table_contact_height)
+            table_hit_z=top + PAD_HALF_HEIGHT + t.table_contact_height, time_limit_per_slot=t.time_limit_per_slot)
         self._blocks = block_goals(object_active=sim.object_active, goals=ep.goals, num_objects=ep.num_objects)
         self._counters = ep.counters()
         self._report = self.outputs.report()

@@ -53,8 +53,9 @@ class RslRlVecEnv(VecEnv):
         self.num_envs = env.num_envs
         self.num_actions = env.num_actions
         self.max_episode_length = int(env.max_episode_length)
-        """Longest episode (control steps): ``steps_per_object * objects_final``. A world with fewer
-        objects ends earlier (``steps_per_object`` per object of that world)."""
+        """Longest episode (control steps): ``steps_per_object * objects_final``; a world with fewer
+        objects ends earlier (``steps_per_object`` per object of that world). With
+        ``TaskConfig.time_limit_per_slot``: ``steps_per_object * max_objects`` in every world."""
         self.device = env.torch_device
         self.cfg = env.config
         self._episode_step = wp.to_torch(env.episode.episode_step)

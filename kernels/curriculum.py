@@ -66,9 +66,8 @@ OBJECTS_CAPPED = wp.constant(0)
 """``CurriculumRules.objects_rule``: the mean over the handover bins weighted by their episodes, each
 weight capped at ``objects_bin_episodes`` (empty bins weigh nothing)."""
 OBJECTS_REFERENCE = wp.constant(1)
-"""``CurriculumRules.objects_rule``: the reference's plain mean over the handover bins, an empty bin as rate 0."""
-OBJECTS_RULES = ("capped", "reference")
-"""``CurriculumConfig.objects_rule`` names, in the order of the OBJECTS_* codes."""
+"""``CurriculumRules.objects_rule``: the reference's plain mean over the handover bins, an empty bin as rate 0
+(codes in the order of ``bimanual_newton.config.OBJECTS_RULES``)."""
 
 RATE_EPS = 1.0e-6
 """A success rate must exceed its threshold by more than this (float32 rounding of exact ties)."""

@@ -174,6 +174,16 @@ def draw_start_flips(u: float, on_0: int, on_1: int, opposite: float, spaced: fv
 
 
 @wp.func
+def child_stream(draw: int, tag: int) -> wp.uint32:
+    """An RNG state for a sub-draw, from a ``draw`` of its parent's stream and a ``tag`` naming the sub-draw.
+
+    ``wp.uint32(draw)`` would be the parent's own state (``wp.randi`` returns it), so the child would
+    replay the parent's next draws; ``wp.rand_init(draw, tag)`` hashes the pair into a fresh state.
+    """
+    return wp.rand_init(draw, tag)
+
+
+@wp.func
 def random_order(stream: wp.uint32, n: int) -> ivec16:
     """A uniformly random permutation of 0..n-1 (Fisher-Yates), then n..15 in place."""
     state = stream

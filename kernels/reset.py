@@ -25,8 +25,9 @@ import warp as wp
 from kernels.curriculum import COUNT_EPS, CURRICULUM_GAP, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE
 from kernels.ik import panda_tcp, vec7
 from kernels.layout import TableLayout, WorldIndices, arm_base_transform, cut_region_centre_x, region_cut
-from kernels.placement import (MAX_OBJECTS, aabb_half_extent, boxes_overlap, draw_goal_split, draw_start_flips, fvec16,
-                               fvec17, ivec16, place_spaced, random_order, spaced_probability, symmetric)
+from kernels.placement import (MAX_OBJECTS, aabb_half_extent, boxes_overlap, child_stream, draw_goal_split,
+                               draw_start_flips, fvec16, fvec17, ivec16, place_spaced, random_order, spaced_probability,
+                               symmetric)
 from scenes.layout import ARM_COORDS, ARM_JOINTS, FINGER_JOINTS, FINGER_Q, NUM_ARMS
 
 FALLBACK_GOAL = wp.constant(0)
@@ -38,6 +39,9 @@ SPLIT_REFERENCE = wp.constant(0)
 """``EpisodeSampling.table_split``: the reference's split (tables and positions accepted together)."""
 SPLIT_COIN = wp.constant(1)
 """``EpisodeSampling.table_split``: each block's start table a fair coin (ours before)."""
+STREAM_GOAL_ORDER = wp.constant(1)
+STREAM_FLIP_ORDER = wp.constant(2)
+"""Tags of :func:`kernels.placement.child_stream` for the two random orders of :func:`draw_tables`."""
 
 
 @wp.struct
@@ -150,11 +154,13 @@ def draw_tables(state: wp.uint32, p: EpisodeSampling, n: int, opposite_prob: flo
             pg[m] = spaced_probability(p.goal_spaced, p.goal_spaced_extent, goal_x_extent, m)
             po[m] = spaced_probability(p.object_spaced, p.object_spaced_extent, object_x_extent, m)
         on_0 = draw_goal_split(wp.randf(s), n, pg)
-        order = random_order(wp.uint32(wp.randi(s)), n)
+        # Each order on a stream of its own: one started at the parent's state would repeat the draws
+        # after it (the flips, the holding arm) and tie which blocks go where to them.
+        order = random_order(child_stream(wp.randi(s), STREAM_GOAL_ORDER), n)
         for i in range(n):
             gt[order[i]] = wp.where(i < on_0, 0, 1)
         flips = draw_start_flips(wp.randf(s), on_0, n - on_0, opposite_prob, po)
-        order = random_order(wp.uint32(wp.randi(s)), n)
+        order = random_order(child_stream(wp.randi(s), STREAM_FLIP_ORDER), n)
         for i in range(n):
             k = order[i]
             g = gt[k]

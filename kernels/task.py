@@ -21,8 +21,9 @@ class TaskRule:
     """When an episode succeeds or ends; built once from ``TaskConfig`` (``bimanual_newton.reward.task_rule``)."""
 
     success_distance: float  # a block within this of its goal is there [m]
-    steps_per_object: int  # time limit = this x blocks in play [control steps]
-    steps_after_success: int  # success terminates after this many more successful steps
+    steps_per_object: int  # time limit = this x blocks in play (or x slots) [control steps]
+    time_limit_per_slot: int  # 1: the time limit counts every object slot (the reference's), 0: blocks in play
+    steps_after_success: int  # success terminates on this many consecutive successful steps (0: the first)
     idle_steps: int  # truncate after this many steps with no block moving (none at its goal)
     idle_motion: float  # a block moving less than this in a step is still [m]
     early_end_start: int  # no idle, fallen-block or pad-on-table end before this step
@@ -132,8 +133,10 @@ def evaluate_task_kernel(
     idle = checked and counters.idle_count[w] > rule.idle_steps
     fell = checked and fell
     hit = checked and hit
-    term = ok and counters.success_steps[w] > rule.steps_after_success
-    trunc = (not term) and (step >= rule.steps_per_object * m or idle or fell or hit or not finite)
+    # The n-th step in a row at the goal ends it (reference: progress >= last unsuccessful step + extra_steps).
+    term = ok and counters.success_steps[w] >= rule.steps_after_success
+    limit = rule.steps_per_object * wp.where(rule.time_limit_per_slot != 0, num_slots, m)
+    trunc = (not term) and (step >= limit or idle or fell or hit or not finite)
     report.terminated[w] = term
     report.truncated[w] = trunc
     report.done[w] = wp.where(term or trunc, 1, 0)
@@ -191,10 +194,12 @@ def begin_episodes(*, reset_mask: wp.array, joint_q: wp.array, object_q_start: w
 
 
 def task_rule(*, success_distance: float, steps_per_object: int, steps_after_success: int, idle_steps: int,
-              idle_motion: float, early_end_start: int, fall_z: float, table_hit_z: float) -> TaskRule:
+              idle_motion: float, early_end_start: int, fall_z: float, table_hit_z: float,
+              time_limit_per_slot: bool = False) -> TaskRule:
     """The end rules as one :class:`TaskRule`."""
     rule = TaskRule()
     rule.success_distance, rule.steps_per_object, rule.steps_after_success = success_distance, steps_per_object, steps_after_success
+    rule.time_limit_per_slot = 1 if time_limit_per_slot else 0
     rule.idle_steps, rule.idle_motion, rule.early_end_start = idle_steps, idle_motion, early_end_start
     rule.fall_z, rule.table_hit_z = fall_z, table_hit_z
     return rule

@@ -70,6 +70,13 @@ CASES = {  # id: (argv, fragments the one line must hold; "{d}" is the files' fo
     "resume_garbage": ([*TOY, "--resume", "{d}/garbage.pt"], ["garbage.pt is truncated or corrupt", "4096 bytes"]),
     "resume_other_network": ([*TOY, "--resume", "{d}/run/checkpoint.pt", "--preset", "cpu"],
                              ["cannot resume", "network.width 16 -> 64"]),
+    "eval_objects_above_slots": (["--eval-objects", "9"], ["--eval-objects", "TrainConfig.eval_objects", "[0, 8]", "9"]),
+    "eval_gap": (["--eval-gap", "2"], ["--eval-gap", "TrainConfig.eval_gap", "[0, 1]", "2.0"]),
+    "eval_opposite": (["--eval-opposite", "1.5"], ["--eval-opposite", "eval_opposite", "1.5"]),
+    "demos_negative": (["--demos", "-1"], ["--demos", "TrainConfig.demos", ">= 0", "-1"]),
+    "demo_fraction": (["--demo-fraction", "1.5"], ["--demo-fraction", "SACConfig.demo_fraction", "[0, 1]", "1.5"]),
+    "tf32_value": (["--tf32", "maybe"], ["--tf32", "expected on or off", "'maybe'"]),
+    "update_mode_choice": (["--update-mode", "graph"], ["--update-mode", "invalid choice", "'graph'"]),
 }
 
 
@@ -115,6 +122,31 @@ def test_tool_bad_input_is_one_line_and_exit_2(case, capsys):
 
     module, argv, fragments = TOOL_CASES[case]
     line = one_line_exit(capsys, importlib.import_module(f"tools.{module}").main, argv)
+    assert ": error: " in line
+    for fragment in fragments:
+        assert fragment in line, f"{fragment!r} not in {line!r}"
+
+
+EVALUATE_CASES = {  # id: (argv, fragments)
+    "missing": (["/missing.pt"], ["checkpoint /missing.pt: no such file"]),
+    "garbage": (["{d}/garbage.pt"], ["garbage.pt is truncated or corrupt"]),
+    "truncated": (["{d}/truncated.pt"], ["truncated.pt is truncated or corrupt"]),
+    "toy_checkpoint": (["{d}/run/checkpoint.pt"], ["trained on the toy env", "sim env only"]),
+    "yaml_not_checkpoint": (["{d}/tiny.yaml"], ["tiny.yaml is truncated or corrupt"]),
+    "nothing": ([], ["nothing to evaluate"]),
+    "gap": (["--expert", "--gap", "2"], ["--gap", "[0, 1]", "2.0"]),
+    "objects": (["--expert", "--objects", "1,9"], ["--objects", "9", "1..8"]),
+    "episodes": (["--expert", "--episodes", "0"], ["--episodes", "0", ">= 1"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(EVALUATE_CASES))
+def test_train_evaluate_bad_input_is_one_line_and_exit_2(case, files, capsys):
+    """Every checkpoint is checked before any env is built: one line, exit 2, no traceback."""
+    from train import evaluate
+
+    argv, fragments = EVALUATE_CASES[case]
+    line = one_line_exit(capsys, evaluate.main, [a.replace("{d}", str(files)) for a in argv])
     assert ": error: " in line
     for fragment in fragments:
         assert fragment in line, f"{fragment!r} not in {line!r}"

@@ -33,6 +33,10 @@ def test_unknown_keys_are_named():
     (lambda: TaskConfig(steps_per_object=0), "steps_per_object must be >= 1, got 0"),
     (lambda: CurriculumConfig(mode="linear"), "mode must be 'success' or 'fixed', got 'linear'"),
     (lambda: EnvConfig(curriculum=CurriculumConfig(objects_final=9.0)), r"objects_final \(9.0\) exceeds"),
+    (lambda: CurriculumConfig(objects_rule="pooled"), r"objects_rule must be one of \('capped', 'reference'\), got 'pooled'"),
+    (lambda: CurriculumConfig(objects_bin_episodes=0), r"objects_bin_episodes must be in \[1, 100000\], got 0"),
+    (lambda: CurriculumConfig(objects_max_handovers=17), r"objects_max_handovers must be None or in \[0, 16\], got 17"),
+    (lambda: CurriculumConfig(gap_jitter=-0.01), r"gap_jitter must be in \[0.0, 1.0\], got -0.01"),
 ])
 def test_bad_values_name_themselves(make, message):
     with pytest.raises(ValueError, match=message):

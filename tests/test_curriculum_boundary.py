@@ -3,8 +3,8 @@ needs ``min_episodes`` episodes (inclusive). Each rule is tried on its own stati
 
 - opposite-goal probability: 1-object, 0-handover episodes, ``opposite_threshold``;
 - table gap: 2-object, 1-handover episodes, ``gap_threshold``;
-- object count: episodes with ceil(object count) = 3 objects, summed over handover counts,
-  ``objects_threshold``.
+- object count: episodes with floor(object count) = 3 objects, over handover counts 0-2,
+  ``objects_threshold`` (each bin weighs as its episodes up to 20: alike over 200 episodes, pooled over 16).
 
 Two configurations: the defaults (0.7 / 0.3 / 0.7 over 200 episodes: 140 / 60 / 140 successes sit
 exactly on the threshold) and distinct binary-exact thresholds (0.75 / 0.25 / 0.625 over 16
@@ -122,15 +122,27 @@ def test_the_object_count_rule_reads_the_floor_of_the_count(count, gate):
 
 
 @pytest.mark.parametrize("count", [2.0, 2.501, 3.002])
-def test_an_empty_handover_bin_counts_as_rate_0(count):
-    """Handover counts 0 and 1 all succeed, no 2-handover episode ran: the mean is 2/3 < 0.7
-    (default threshold), so the count stays; with the 2-handover bin filled as well it steps."""
+def test_the_reference_rule_counts_an_empty_handover_bin_as_rate_0(count):
+    """``objects_rule="reference"``: handover counts 0 and 1 all succeed, no 2-handover episode ran: the
+    mean is 2/3 < 0.7 (default threshold), so the count stays; with the 2-handover bin filled as well it steps."""
     n = int(np.floor(count + 1e-4))
-    config = CurriculumConfig(min_episodes=EXACT.min_episodes)
+    config = CurriculumConfig(min_episodes=EXACT.min_episodes, objects_rule="reference", objects_max_handovers=2)
     c = count_curriculum(count)
     cur.advance_curriculum(rules=curriculum_rules(config), curriculum=c,
                            stats=wp.array(count_stats(n, handovers=(0, 1)), dtype=wp.float32, device="cpu"))
     assert float(c.numpy()[2]) == pytest.approx(count, abs=1e-6)
     cur.advance_curriculum(rules=curriculum_rules(config), curriculum=c,
                            stats=wp.array(count_stats(n), dtype=wp.float32, device="cpu"))
+    assert float(c.numpy()[2]) == pytest.approx(count + config.objects_step, abs=1e-5)
+
+
+@pytest.mark.parametrize("count", [2.0, 2.501, 3.002])
+def test_the_capped_rule_skips_an_empty_handover_bin(count):
+    """The default rule (``objects_rule="capped"``): the same statistics step the count at once, an
+    empty bin weighing nothing."""
+    n = int(np.floor(count + 1e-4))
+    config = CurriculumConfig(min_episodes=EXACT.min_episodes)
+    c = count_curriculum(count)
+    cur.advance_curriculum(rules=curriculum_rules(config), curriculum=c,
+                           stats=wp.array(count_stats(n, handovers=(0, 1)), dtype=wp.float32, device="cpu"))
     assert float(c.numpy()[2]) == pytest.approx(count + config.objects_step, abs=1e-5)

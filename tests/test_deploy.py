@@ -291,7 +291,7 @@ def test_cli_bad_values_one_line_exit_2(files, tmp_path, capsys, case):
 
 
 @pytest.mark.parametrize("name, fragment", [("missing.pt", "no such file"),
-                                            ("garbage.pt", "not readable by torch.load"),
+                                            ("garbage.pt", "is truncated or corrupt"),
                                             ("ppo.pt", "algorithm 'ppo', only SAC")])
 def test_cli_bad_checkpoints_one_line_exit_2(tmp_path, capsys, name, fragment):
     (tmp_path / "garbage.pt").write_bytes(os.urandom(512))
@@ -300,7 +300,7 @@ def test_cli_bad_checkpoints_one_line_exit_2(tmp_path, capsys, name, fragment):
         export_policy.main([str(tmp_path / name), "--format", "torchscript", "--out", str(tmp_path / "x.pt")])
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and len(err.strip().splitlines()) == 1, err
-    assert f"CHECKPOINT {tmp_path / name}: {fragment}" in err
+    assert str(tmp_path / name) in err and fragment in err, err
 
 
 def test_cli_exit_status_in_a_real_process(tmp_path):

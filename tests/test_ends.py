@@ -24,7 +24,7 @@ from .env_access import read, write
 
 N = 2
 AFTER_SUCCESS = 3
-"""TaskConfig.steps_after_success here (not the default 5): success seen on step 1 ends the episode on step 4."""
+"""TaskConfig.steps_after_success here (not the default 5): success seen on steps 1, 2, 3 ends the episode on step 3."""
 IDLE_STEPS = 8
 STEPS_PER_OBJECT = 1000
 PAD_HALF_HEIGHT = 0.012
@@ -91,22 +91,23 @@ def reasons(codes) -> list[str]:
     return [END_REASONS[c] for c in codes]
 
 
-def test_success_terminates_exactly_steps_after_success_later(vec_env):
-    """World 0's goal is put on its block: success from step 1, so the episode terminates on step
-    1 + steps_after_success = 4 (not 3, not 5), with terminated and not truncated. World 1 hits its
-    time limit on that same step: truncated, not terminated. rsl-rl's time_outs = [False, True],
-    dones = [1, 1], and the adapter counts 2 finished episodes of which 1 succeeded."""
+def test_success_terminates_on_the_steps_after_success_th_step_at_the_goal(vec_env):
+    """World 0's goal is put on its block: success from step 1, so the episode terminates on the
+    steps_after_success-th step in a row at the goal, step 3 (not 2, not 4; the reference's rule),
+    with terminated and not truncated. World 1 hits its time limit on that same step: truncated, not
+    terminated. rsl-rl's time_outs = [False, True], dones = [1, 1], and the adapter counts 2 finished
+    episodes of which 1 succeeded."""
     env = vec_env.env
     reset_far_from_goals(env)
     goals = read(env, "goals")
     goals[0, 0] = block_q(env)[0, :3]
     write(env, "goals", goals)
     steps = read(env, "episode_step")
-    steps[1] = STEPS_PER_OBJECT - (AFTER_SUCCESS + 1)  # world 1's last step is step 4 from now
+    steps[1] = STEPS_PER_OBJECT - AFTER_SUCCESS  # world 1's last step is step 3 from now
     write(env, "episode_step", steps)
     stats_before = env.episode_stats.cpu().numpy().copy()
 
-    for k in range(1, AFTER_SUCCESS + 1):  # steps 1..3: world 0 succeeds, nothing ends yet
+    for k in range(1, AFTER_SUCCESS):  # steps 1, 2: world 0 succeeds, nothing ends yet
         _, reward, dones, extras = vec_env.step(zeros())
         assert read(env, "success").tolist() == [True, False], k
         assert read(env, "terminated").tolist() == [False, False], k
@@ -115,12 +116,12 @@ def test_success_terminates_exactly_steps_after_success_later(vec_env):
         assert reward[0].item() == 0.0 and reward[1].item() == -1.0
         assert extras["log"]["Task/episodes_finished"].item() == 0.0
         assert extras["log"]["Task/episodes_succeeded"].item() == 0.0  # success, but not finished
-        assert read(env, "episode_length").tolist() == [k, STEPS_PER_OBJECT - (AFTER_SUCCESS + 1) + k]
-    _, reward, dones, extras = vec_env.step(zeros())  # step 4
+        assert read(env, "episode_length").tolist() == [k, STEPS_PER_OBJECT - AFTER_SUCCESS + k]
+    _, reward, dones, extras = vec_env.step(zeros())  # step 3
     assert read(env, "terminated").tolist() == [True, False]
     assert read(env, "truncated").tolist() == [False, True]
     assert reasons(read(env, "end_reason")) == ["success", "time limit"]
-    assert read(env, "episode_length").tolist() == [AFTER_SUCCESS + 1, STEPS_PER_OBJECT]
+    assert read(env, "episode_length").tolist() == [AFTER_SUCCESS, STEPS_PER_OBJECT]
     assert dones.tolist() == [1, 1]
     assert extras["time_outs"].tolist() == [False, True]
     log = extras["log"]
@@ -299,3 +300,21 @@ def test_time_limit_is_steps_per_object_times_objects(vec_env):
     out = step(env)
     assert out["truncated"].tolist() == [True, False] and not out["terminated"].any()
     assert out["reason"].tolist() == [END_TIME_LIMIT, END_NONE] and out["length"][0] == limit
+
+
+def test_time_limit_per_slot_counts_every_slot():
+    """``TaskConfig.time_limit_per_slot`` (the reference's): one block in 8 slots runs past
+    steps_per_object x 1 and truncates on step steps_per_object x 8 exactly; ``max_episode_length`` says so."""
+    cfg = replace(CONFIG, task=replace(CONFIG.task, time_limit_per_slot=True))
+    env = make_env(N, device="cpu", config=cfg)
+    slots = cfg.scene.max_objects
+    assert env.max_episode_length == RslRlVecEnv(env).max_episode_length == STEPS_PER_OBJECT * slots
+    reset_far_from_goals(env)
+    assert read(env, "num_objects").tolist() == [1, 1]
+    for limit, ends in ((STEPS_PER_OBJECT, False), (STEPS_PER_OBJECT * slots, True)):
+        write(env, "episode_step", np.full(N, limit - 1))
+        write(env, "idle_count", np.zeros(N))
+        out = step(env)
+        assert out["length"].tolist() == [limit, limit]
+        assert out["truncated"].tolist() == [ends, ends], limit
+        assert reasons(out["reason"]) == (["time limit"] * N if ends else ["running"] * N), limit

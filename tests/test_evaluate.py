@@ -215,3 +215,26 @@ def test_bad_values_name_the_field_value_and_range(flags, message, capsys):
     with pytest.raises(SystemExit):
         evaluate.parse_args([])
     assert "nothing to evaluate" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("per_slot", [False, True])
+def test_table_header_names_the_per_slot_time_limit(tmp_path, monkeypatch, per_slot):
+    """``TaskConfig.time_limit_per_slot`` (the reference's time limit) is named in the tables' header,
+    and only then. No sim: the env, the expert and the strata are stand-ins."""
+    from bimanual_newton import TaskConfig
+
+    def base(**fields):
+        return EnvConfig(task=TaskConfig(time_limit_per_slot=per_slot), **fields)
+
+    def fake_env(num_envs, device, config):
+        return types.SimpleNamespace(torch_device="cpu", sim=types.SimpleNamespace(model=None), config=config)
+
+    monkeypatch.setattr(evaluate, "EnvConfig", base)
+    monkeypatch.setattr(evaluate, "make_env", fake_env)
+    monkeypatch.setattr(evaluate, "expert_policy", lambda env: None)
+    monkeypatch.setattr(evaluate, "evaluate_strata", lambda *a: fake_counts([3, 2, 1], [4, 2, 2], [30, 40, 7]))
+    evaluate.main(["--expert", "--device", "cpu", "--objects", "1,2", "--out", str(tmp_path)])
+    header = (tmp_path / "table2.md").read_text()
+    note = "Time limit 100 steps x 8 slots, the reference's (TaskConfig.time_limit_per_slot)."
+    assert (note in header) == per_slot, header[:600]
+    assert (note in (tmp_path / "table1.md").read_text()) == per_slot

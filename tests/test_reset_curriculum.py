@@ -382,6 +382,25 @@ def test_block_and_goal_geometry(harness, gap, count):
         assert (qd[idx.object_dof_start.numpy()[..., None] + np.arange(6)] == 0).all()
 
 
+@pytest.mark.parametrize("gap, fields, low, high", [
+    (0.10, {}, 0.10, 0.11),  # below the final: gap + U(0, 1 cm)
+    (0.295, {}, 0.295, 0.30),  # capped at gap_final (0.30), as the reference caps it at its final gap
+    (0.30, {}, 0.30, 0.30),  # at the final: every world at exactly the final gap
+    (0.18, {"gap_final": 0.20, "gap_jitter": 0.05}, 0.18, 0.20),
+    (0.35, {}, 0.35, 0.35),  # a curriculum gap set past the final by hand is not cut
+])
+def test_gap_jitter_is_capped_at_the_final_gap(harness, gap, fields, low, high):
+    r = harness.reset(curriculum=(gap, 0.5, 1.0), curriculum_config=CurriculumConfig(**fields))
+    gaps = r["table_gap"].astype(np.float64)
+    assert gaps.min() >= low - 1e-6 and gaps.max() <= high + 1e-6, (gaps.min(), gaps.max())
+    if high > low:  # the jitter still spreads the gaps, and the capped cases pile up at the cap
+        assert gaps.max() - gaps.min() > 0.5 * (high - low)
+    capped = np.isclose(gaps, high, atol=1e-6).mean()
+    jitter = fields.get("gap_jitter", CurriculumConfig().gap_jitter)
+    expected = max(0.0, 1.0 - (high - gap) / jitter)  # P(gap + U(0, jitter) >= cap)
+    assert abs(capped - expected) < 4 * np.sqrt(max(expected * (1 - expected), 1e-4) / N) + 0.01, (capped, expected)
+
+
 def test_single_block_covers_the_region(harness):
     """One block (and goal) is uniform over the whole region: range and standard deviation."""
     task = replace(TaskConfig(), start_in_hand_prob=0.0)
@@ -474,8 +493,12 @@ def test_advance_rules(bins, expected_change):
         assert np.allclose(c, start + np.array(expected_change), atol=1e-6) and (s == 0).all()
 
 
-# Reference object-count schedule. Gap and opposite-goal probability sit at their final values, so
-# only the object rule can fire (the gap rule reads the (2, 1) bin too).
+# Object-count schedule. Gap and opposite-goal probability sit at their final values, so only the
+# object rule can fire (the gap rule reads the (2, 1) bin too).
+REFERENCE_COUNT_RULE = CurriculumConfig(objects_rule="reference", objects_max_handovers=2)
+"""The reference's count rule: the plain mean over 0..2 handovers, an empty bin as rate 0."""
+
+
 def _objects(count, bins, config=None):
     c, s = _advance(np.array([0.30, 0.8, count], np.float32), _stats(bins), config)
     return float(c[2]), bool((s == 0).all())
@@ -509,9 +532,44 @@ def _objects(count, bins, config=None):
     (8.0, {(8, 0): (200, 200)}, 8.0),  # final: never fires
 ])
 def test_reference_object_rule(count, bins, expected):
-    new, cleared = _objects(count, bins)
+    new, cleared = _objects(count, bins, REFERENCE_COUNT_RULE)
     assert abs(new - expected) < 1e-5, (count, bins, new, expected)
     assert cleared == (abs(new - count) > 1e-5)  # the window restarts exactly when the count changed
+
+
+@pytest.mark.parametrize("count, bins, fields, expected", [
+    # weights min(episodes, 20): (10 x 1.0 + 20 x 0.6 + 20 x 0.6) / 50 = 0.68 (the reference's plain mean 0.733)
+    (2.0, {(2, 0): (10, 10), (2, 1): (60, 100), (2, 2): (60, 100)}, {}, 2.0),
+    # weight 1 per non-empty bin: (1.0 + 0.6 + 0.6) / 3 = 0.733 > 0.7
+    (2.0, {(2, 0): (10, 10), (2, 1): (60, 100), (2, 2): (60, 100)}, {"objects_bin_episodes": 1}, 2.501),
+    # a bin's rate counts all its episodes: (20 x 1.0 + 20 x 0.75 + 20 x 0.75) / 60 = 0.833
+    (2.0, {(2, 0): (100, 100), (2, 1): (150, 200), (2, 2): (150, 200)}, {}, 2.501),
+    (2.0, {(2, 0): (150, 150), (2, 1): (50, 50)}, {}, 2.501),  # the empty 2-handover bin weighs nothing: 1.0
+    (2.0, {(2, 0): (150, 150), (2, 1): (49, 49)}, {}, 2.0),  # 199 episodes: one short of min_episodes
+    (2.0, {(2, 3): (200, 200)}, {}, 2.0),  # 3 handovers of 2 blocks: no such bin
+    # every handover count enters, 3 handovers too: (20 x 1.0 + 20 x 0.0) / 40 = 0.5; without it 1.0
+    (3.002, {(3, 1): (200, 200), (3, 3): (0, 20)}, {}, 3.002),
+    (3.002, {(3, 1): (200, 200)}, {}, 3.503),
+    # a rare bin weighs as its episodes: 20 / (20 + 5) = 0.8 > 0.7, 20 / (20 + 10) = 0.667 is not
+    (7.01, {(7, 7): (195, 195), (7, 3): (0, 5)}, {}, 7.511),
+    (7.01, {(7, 7): (195, 195), (7, 3): (0, 10)}, {}, 7.01),
+    # objects_max_handovers=1: the failed 2-handover bin stays out, (20 + 20) / 40 = 1.0; else 0.667
+    (2.0, {(2, 0): (100, 100), (2, 1): (100, 100), (2, 2): (0, 100)}, {"objects_max_handovers": 1}, 2.501),
+    (2.0, {(2, 0): (100, 100), (2, 1): (100, 100), (2, 2): (0, 100)}, {}, 2.0),
+    (2.501, {(2, 0): (20, 20), (2, 1): (90, 90), (2, 2): (90, 90)}, {}, 3.002),  # floor(2.501) = 2 decides
+    (2.501, {(3, 0): (200, 200), (3, 1): (200, 200), (3, 2): (200, 200)}, {}, 2.501),
+])
+def test_capped_object_rule(count, bins, fields, expected):
+    """The default count rule (``objects_rule="capped"``): each handover bin of n = floor(count) blocks
+    weighs as its episodes up to ``objects_bin_episodes`` (20), empty bins not at all, all counts 0..n."""
+    new, cleared = _objects(count, bins, CurriculumConfig(**fields))
+    assert abs(new - expected) < 1e-5, (count, bins, new, expected)
+    assert cleared == (abs(new - count) > 1e-5)
+
+
+def test_objects_rule_names_match_the_kernel_codes():
+    for name in ("capped", "reference"):
+        assert curriculum_rules(CurriculumConfig(objects_rule=name)).objects_rule == getattr(cur, f"OBJECTS_{name.upper()}")
 
 
 def test_clamping_and_final_values():

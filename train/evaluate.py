@@ -37,7 +37,7 @@ from pathlib import Path
 import torch
 
 from bimanual_newton import EnvConfig, make_env
-from bimanual_newton.cli import one_line_errors
+from bimanual_newton.cli import ArgumentParser, one_line_errors
 from bimanual_newton.cli import add_common_args, add_scene_args, add_sim_args, configure_warp, scene_config, sim_config
 from bimanual_newton.expert import ScriptedExpert
 from scenes.scene import SceneConfig
@@ -103,6 +103,17 @@ def evaluation_config(base: EnvConfig, objects: list[int], gap: float, seed: int
     return dataclasses.replace(base, curriculum=curriculum, seed=seed)
 
 
+def time_limit_note(config: EnvConfig) -> str:
+    """The table header's note on the time limit: none for ours (``steps_per_object`` x blocks), the
+    reference's (x slots) named when ``TaskConfig.time_limit_per_slot`` is set, episode lengths then
+    comparable with the paper's."""
+    task = config.task
+    if not task.time_limit_per_slot:
+        return ""
+    return (f" Time limit {task.steps_per_object} steps x {config.scene.max_objects} slots, the reference's "
+            f"(TaskConfig.time_limit_per_slot).")
+
+
 @dataclass
 class Report:
     counts: dict[str, dict[str, Counts]]
@@ -125,7 +136,8 @@ def parse_objects(parser: argparse.ArgumentParser, text: str, most: int) -> list
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(parser)
     parser.add_argument("checkpoints", nargs="*", help="SAC or PPO checkpoints (seeds of one method: mean ± std)")
     parser.add_argument("--expert", action="store_true", help="evaluate the scripted expert")
@@ -173,6 +185,7 @@ def main(argv: list[str] | None = None, on_round: Callable | None = None) -> Rep
     counts: dict[str, dict[str, Counts]] = {}
     written: list[Path] = []
     device_name = None
+    notes: dict[str, None] = {}  # the time-limit notes of the configs evaluated, once each
     for group, name in jobs:
         if group == "expert":
             base = EnvConfig(sim=sim_config(args), scene=scene_config(args))
@@ -182,6 +195,7 @@ def main(argv: list[str] | None = None, on_round: Callable | None = None) -> Rep
         if args.safety:
             base = dataclasses.replace(base, safety=dataclasses.replace(base.safety, enabled=True))
         config = evaluation_config(base, args.objects, args.gap, args.seed)
+        notes[time_limit_note(config)] = None
         key = json.dumps(dataclasses.asdict(config), sort_keys=True, default=str)
         if key not in envs:
             t0 = time.perf_counter()
@@ -214,7 +228,8 @@ def main(argv: list[str] | None = None, on_round: Callable | None = None) -> Rep
     header = (f"Fixed curriculum at gap {args.gap:.2f} m, {args.num_envs} worlds, {args.episodes} episodes asked per "
               f"(blocks, handovers) stratum, deterministic policy, seed {args.seed}, device "
               f"{device_name or args.device or 'default'}; groups: "
-              + "; ".join(f"{g}: {', '.join(by)}" for g, by in counts.items()) + ". Mean ± std over checkpoints.")
+              + "; ".join(f"{g}: {', '.join(by)}" for g, by in counts.items()) + ". Mean ± std over checkpoints."
+              + "".join(notes))
     out = Path(args.out)
     written += write_tables(out, summaries, args.objects, paper, header)
     write_json(out / "results.json", counts, summaries, {**{k: v for k, v in vars(args).items()}, "device_name": device_name})

@@ -315,11 +315,12 @@ class Runner:
         if d.is_main:
             os.makedirs(cfg.log_dir, exist_ok=True)
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        obs = self.env.reset()  # before the clock: the first reset may compile the env's kernels
         d.broadcast_(self._shared_tensors())  # one starting point on every rank (a resume included)
         start = last_log = last_ckpt = time.perf_counter()
         if self.demos is not None:  # a resumed run refills them too; their time is training time
             self.collect_demos()
-        obs = self.env.reset()
+            obs = self.env.reset()
         base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
         losses, scalars = {}, {}
         try:
