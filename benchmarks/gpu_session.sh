@@ -144,7 +144,7 @@ if [ "$mode" = "speed" ]; then
   # Issue 27, call 2: updates/s and TFLOP/s at batch 4096 with 1, 2 and 8 active blocks of 8 slots: the
   # learner before issue 27 (fp32-all: eager fp32, every slot) against the active slots only, TF32, graphs, bf16.
   timeout 330 python -m benchmarks.sac_speed --device cuda --updates ${SPEED_UPDATES:-60} --warmup 6 --active 1 2 8 \
-    --variants ${SAC_VARIANTS:-fp32-all eager cuda_graph cuda_graph+bf16+fused} --out "$OUT/sac_speed.jsonl" 2>&1 \
+    --variants ${SAC_VARIANTS:-fp32-all cuda_graph cuda_graph+matmul cuda_graph+bf16+fused cuda_graph+bf16+fused+matmul} --out "$OUT/sac_speed.jsonl" 2>&1 \
     | grep -v "^Module" | python -c "import json,sys
 for line in sys.stdin:
     try: r = json.loads(line)

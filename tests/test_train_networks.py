@@ -163,3 +163,29 @@ def test_policy_sampling_traces_under_torch_compile():
         got = compiled(mean, log_std)
         for e, g in zip(expected, got):
             torch.testing.assert_close(g, e)
+
+
+@pytest.mark.parametrize("symmetry", ["none", "both"])
+def test_attention_by_hand_equals_the_fused_kernel(symmetry):
+    """NetworkConfig.attention is a speed choice: sdpa and matmul give the same outputs (float
+    reassociation: 1e-6) on the same weights, masks with inactive slots included."""
+    outputs = {}
+    for mode in ("sdpa", "matmul"):
+        torch.manual_seed(0)
+        policy, critic = build_networks(replace(SMALL, symmetry=symmetry, attention=mode))
+        tokens, mask, action = random_batch(3)
+        outputs[mode] = (policy(tokens, mask, deterministic=True)[0], *critic(tokens, mask, action))
+    for a, b in zip(outputs["sdpa"], outputs["matmul"]):
+        assert (a - b).abs().max() <= 1e-5
+    with pytest.raises(ValueError, match="NetworkConfig.attention must be one of"):
+        NetworkConfig(attention="flash")
+
+
+def test_a_resume_may_change_how_attention_is_computed_only():
+    from train.checkpoint import config_changes
+
+    saved = {"network": {"width": 256, "attention": "auto"}}
+    refused, changed = config_changes(saved, {"network": {"width": 256, "attention": "matmul"}})
+    assert refused == [] and changed == ["network.attention 'auto' -> 'matmul'"]
+    refused, _ = config_changes(saved, {"network": {"width": 128, "attention": "auto"}})
+    assert refused == ["network.width 256 -> 128"]

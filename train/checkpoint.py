@@ -26,6 +26,8 @@ REQUIRED_KEYS = ("agent", "counters", "curriculum", "curriculum_stats", "rng")
 FIXED = {"network": None, "train": ("env",)}
 """Config fields a resume cannot change (None: the whole section: shapes and symmetry mode): the saved
 networks would not fit."""
+FREE = {"network": ("attention",)}
+"""Fields of a :data:`FIXED` section a resume may change: how the same networks compute, not their shapes."""
 NOT_CARRIED = {"train": ("device",)}
 """Saved fields that do not become a resumed run's defaults (the machine may differ)."""
 
@@ -147,7 +149,8 @@ def config_changes(saved: dict, current: dict) -> tuple[list[str], list[str]]:
             before = flatten(old).get(name, "(absent)")
             if before == value or name in NOT_CARRIED.get(section, ()):
                 continue
-            fixed = section in FIXED and (FIXED[section] is None or name in FIXED[section])
+            fixed = section in FIXED and (FIXED[section] is None or name in FIXED[section]) \
+                and name not in FREE.get(section, ())
             (refused if fixed else changed).append(f"{section}.{name} {before!r} -> {value!r}")
     return refused, changed
 

@@ -28,7 +28,7 @@ from bimanual_newton.config import EnvConfig, config_from_dict  # the project's 
 
 from .checkpoint import CheckpointError, check_resumable, config_changes, describe, read_checkpoint, saved_defaults
 from .distributed import Distributed, init_distributed, shutdown_distributed
-from .networks import NetworkConfig
+from .networks import ATTENTION_MODES, NetworkConfig
 from .relabel import MOVED_RULES, RELABEL_MODES, RelabelConfig
 from .replay import Batch, ReplayBuffer, ReplayConfig
 from .runner import BEST_NAME, CHECKPOINT_NAME, NonFiniteLosses, Runner, TrainConfig, update_budget, updates_for_ratio
@@ -49,7 +49,7 @@ FLAGS = {  # section -> {config field: flag}; the flag's argparse dest is its na
     "sac": {"batch_size": "--batch-size", "compile": "--compile", "bf16": "--bf16", "tf32": "--tf32", "demo_fraction": "--demo-fraction", "compile_mode": "--compile-mode",
             "fused_adam": "--fused-adam", "update_mode": "--update-mode", "target_entropy": "--target-entropy",
             "log_alpha_clamp": "--log-alpha-clamp"},
-    "network": {"symmetry": "--symmetry"},
+    "network": {"symmetry": "--symmetry", "attention": "--attention"},
     "replay": {"capacity": "--capacity"},
     "relabel": {"mode": "--relabel", "moved_rule": "--moved-rule", "fresh_air_prob": "--fresh-air-prob"},
 }
@@ -84,6 +84,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resume", metavar="PATH", help="continue from a checkpoint (networks, optimisers, alpha, "
                    "curriculum, RNG, counters; the replay refills)")
     p.add_argument("--symmetry", choices=SYMMETRY_MODES, help="default both")
+    p.add_argument("--attention", choices=ATTENTION_MODES, help="auto (default: fused on CUDA, by hand on the "
+                   "CPU), sdpa or matmul: how attention is computed (a speed choice, the same function)")
     p.add_argument("--relabel", choices=RELABEL_MODES, help="default object")
     p.add_argument("--moved-rule", choices=MOVED_RULES, help="object relabelling keeps hindsight goals of objects that "
                    "moved from t to t' (window, default) or moved in step t or are at their goal (step)")

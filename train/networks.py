@@ -23,6 +23,7 @@ from bimanual_newton.reward import far_objects
 
 
 SYMMETRY_MODES = ("none", "actor", "critic", "both")
+ATTENTION_MODES = ("auto", "sdpa", "matmul")
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,11 @@ class NetworkConfig:
     """Append each slot's hand-to-object and object-to-goal vectors to its token (object-centric input)."""
     position_scale: float = 10.0
     """Positions and finger widths enter the networks in units of 1 / this metre (10: decimetres)."""
+    attention: str = "auto"
+    """How attention is computed: auto (fused ``scaled_dot_product_attention`` on CUDA, the softmax by
+    hand on the CPU, where the fused kernel costs far more at K <= 16), sdpa or matmul (either one on
+    every device). The same function: a speed choice (on an H100, 2 slots ran 14 updates/s with sdpa
+    against 96 for 1 slot, which skips attention; matmul is the candidate to time there)."""
     hide_partner: bool = False
     """Human-robot mode (paper Sec. IV-D): the actor sees its partner arm's state as zeros. Applied
     to each of the actor's passes after the mirror map, so in the shared actor's mirrored pass too
@@ -60,6 +66,8 @@ class NetworkConfig:
         for name in ("width", "heads", "layers", "feedforward", "head_hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.attention not in ATTENTION_MODES:
+            raise ValueError(f"NetworkConfig.attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
         if self.width % self.heads:
             raise ValueError(f"NetworkConfig.width ({self.width}) must be a multiple of heads ({self.heads})")
         if not self.position_scale > 0.0:
@@ -116,9 +124,9 @@ class TokenFeatures(nn.Module):
 class MaskedSelfAttention(nn.Module):
     """Multi-head self-attention whose keys are restricted to active slots."""
 
-    def __init__(self, width: int, heads: int):
+    def __init__(self, width: int, heads: int, mode: str = "auto"):
         super().__init__()
-        self.heads = heads
+        self.heads, self.mode = heads, mode
         self.qkv = nn.Linear(width, 3 * width)
         self.out = nn.Linear(width, width)
 
@@ -128,7 +136,7 @@ class MaskedSelfAttention(nn.Module):
         if k == 1:  # softmax over one key (always attendable, see TokenEncoder) is 1: y = v
             return self.out(F.linear(x, self.qkv.weight[2 * w :], self.qkv.bias[2 * w :]))
         q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        if x.device.type == "cpu":
+        if self.mode == "matmul" or (self.mode == "auto" and x.device.type == "cpu"):
             # The same softmax(q k^T / sqrt(d)) v by hand: CPU's fused kernel costs far more at K <= 16.
             scores = (q @ key.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
             y = scores.masked_fill(~attend[:, None, None, :], float("-inf")).softmax(-1) @ v
@@ -140,10 +148,10 @@ class MaskedSelfAttention(nn.Module):
 class Block(nn.Module):
     """Pre-LayerNorm Transformer block: x + attn(LN x), then x + FF(LN x)."""
 
-    def __init__(self, width: int, heads: int, feedforward: int):
+    def __init__(self, width: int, heads: int, feedforward: int, attention: str = "auto"):
         super().__init__()
         self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
-        self.attn = MaskedSelfAttention(width, heads)
+        self.attn = MaskedSelfAttention(width, heads, attention)
         self.ff = nn.Sequential(nn.Linear(width, feedforward), nn.ReLU(), nn.Linear(feedforward, width))
 
     def forward(self, x: torch.Tensor, attend: torch.Tensor) -> torch.Tensor:
@@ -163,7 +171,8 @@ class TokenEncoder(nn.Module):
         self.pool, self.phasic, self.success_distance = pool, config.phasic, success_distance
         self.features = TokenFeatures(config, in_dim - spaces.TOKEN_DIM)
         self.embed = nn.Sequential(nn.Linear(self.features.out_dim, config.width), nn.ReLU())
-        self.blocks = nn.ModuleList(Block(config.width, config.heads, config.feedforward) for _ in range(config.layers))
+        self.blocks = nn.ModuleList(Block(config.width, config.heads, config.feedforward, config.attention)
+                                    for _ in range(config.layers))
         self.norm = nn.LayerNorm(config.width)
 
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
