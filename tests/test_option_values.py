@@ -205,17 +205,9 @@ def test_moved_distance_2cm_moves_the_threshold_of_both_rules():
     """The four blocks of tests/test_train_relabel.py's hand example, with moved_distance 2 cm instead
     of 2 mm: step rule |s' - s| = 1 cm, 0, 0, 1 mm -> none moved (only block 2, at its goal, keeps);
     window |achieved(t') - s| = 3 cm, 5 mm, 0, 1 mm -> block 0 only. (2 mm: T F T F and T T F F.)"""
-    from tests.test_train_relabel import tokens
+    from tests.test_train_relabel import four_blocks
 
-    s = [[0.30, 0.0, 0.02], [0.40, 0.0, 0.02], [0.50, 0.0, 0.02], [0.60, 0.0, 0.02]]
-    s_next = [[0.31, 0.0, 0.02], [0.40, 0.0, 0.02], [0.50, 0.0, 0.02], [0.601, 0.0, 0.02]]
-    at_future = torch.tensor([[[0.33, 0.0, 0.02], [0.405, 0.0, 0.02], [0.50, 0.0, 0.02], [0.601, 0.0, 0.02]]])
-    goals = [[-0.3, 0.0, 0.02], [-0.3, 0.0, 0.02], [0.51, 0.0, 0.02], [-0.3, 0.0, 0.02]]
-    z = torch.zeros(1)
-    batch = Batch(tokens=tokens(s, goals), next_tokens=tokens(s_next, goals), mask=torch.ones(1, 4),
-                  action=torch.zeros(1, 8), reward=z, terminated=z, truncated=z, gap=torch.full((1,), 0.3),
-                  row=z.long(), world=z.long())
-    task = TaskConfig(success_distance=0.05)
+    batch, at_future, task = four_blocks()
     step = keeps_hindsight_goal(batch, at_future, RelabelConfig(moved_rule="step", moved_distance=0.02), task)
     window = keeps_hindsight_goal(batch, at_future, RelabelConfig(moved_rule="window", moved_distance=0.02), task)
     assert step[0].tolist() == [False, False, True, False]

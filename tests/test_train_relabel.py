@@ -23,12 +23,11 @@ def tokens(positions, goals) -> torch.Tensor:
     return t
 
 
-def test_moved_rule_by_hand():
-    # Four blocks (x in metres), stored goals far away except block 2's (1 cm off: within d_eps 5 cm):
-    # block 0 moves 1 cm in step t (s -> s') and is 3 cm from s at t';
-    # block 1 is still in step t and nudged 5 mm after it (at t');
-    # block 2 is still, at its goal;
-    # block 3 creeps 1 mm in step t (below moved_distance 2 mm), still at t'.
+def four_blocks() -> tuple[Batch, torch.Tensor, TaskConfig]:
+    """(batch, achieved positions at t', task) of four blocks (x in metres), stored goals far away
+    except block 2's (1 cm off: within d_eps 5 cm): block 0 moves 1 cm in step t (s -> s') and is
+    3 cm from s at t'; block 1 is still in step t and nudged 5 mm after it (at t'); block 2 is still,
+    at its goal; block 3 creeps 1 mm in step t, still at t'."""
     s = [[0.30, 0.0, 0.02], [0.40, 0.0, 0.02], [0.50, 0.0, 0.02], [0.60, 0.0, 0.02]]
     s_next = [[0.31, 0.0, 0.02], [0.40, 0.0, 0.02], [0.50, 0.0, 0.02], [0.601, 0.0, 0.02]]
     at_future = torch.tensor([[[0.33, 0.0, 0.02], [0.405, 0.0, 0.02], [0.50, 0.0, 0.02], [0.601, 0.0, 0.02]]])
@@ -37,7 +36,12 @@ def test_moved_rule_by_hand():
     batch = Batch(tokens=tokens(s, goals), next_tokens=tokens(s_next, goals), mask=torch.ones(1, 4),
                   action=torch.zeros(1, 8), reward=z, terminated=z, truncated=z, gap=torch.full((1,), 0.3),
                   row=z.long(), world=z.long())
-    task = TaskConfig(success_distance=0.05)
+    return batch, at_future, TaskConfig(success_distance=0.05)
+
+
+def test_moved_rule_by_hand():
+    # moved_distance 2 mm: block 3's 1 mm creep is below it.
+    batch, at_future, task = four_blocks()
     step = keeps_hindsight_goal(batch, at_future, RelabelConfig(moved_rule="step", moved_distance=0.002), task)
     window = keeps_hindsight_goal(batch, at_future, RelabelConfig(moved_rule="window", moved_distance=0.002), task)
     # step:   |s' - s| = 0.01, 0, 0, 0.001 -> moved T F F F; at goal (|s' - g| <= 0.05): F F T F.
