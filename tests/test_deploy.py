@@ -239,6 +239,7 @@ BAD = {  # id: (change to a valid state, fragments of the message)
     "width_in_mm": (edit("finger_width", 1, 40.0), ["finger_width[1] = 40", "[0, 0.08] m"]),
     "width_negative": (edit("finger_width", 0, -0.01), ["finger_width[0] = -0.01", "[0, 0.08] m"]),
     "quat_not_unit": (edit("block_quat", 0, [0.0, 0.0, 0.0, 2.0]), ["block_quat[0] =", "norm 2", "unit quaternion"]),
+    "quat_too_short": (edit("block_quat", 0, [0.0, 0.0, 0.0, 0.5]), ["block_quat[0] =", "norm 0.5", "unit quaternion"]),
     "speed_mm_per_s": (edit("tcp_vel", 0, [300.0, 0.0, 0.0]), ["tcp_vel[0] =", "speed 300 m/s", "units m/s?"]),
     "active_half": (edit("active", 0, 0.5), ["active[0] = 0.5", "must be 0 or 1"]),
     "none_active": (lambda p: {**p, "active": np.zeros(8)}, ["no block is active"]),
