@@ -195,6 +195,22 @@ def test_tcp_targets_by_hand(files):
                                [[-0.02, 0.2, 0.06], [0.20, 0.0, 0.02]], atol=1e-12)
 
 
+def test_tcp_targets_under_the_ramp_drive_by_hand(files):
+    """A ramp-drive export (spec brake_decel > 0): the bound a TCP moves towards at speed v is pulled
+    in by its stopping distance v^2 / (2 decel), as the env's kernel does; never past the TCP itself."""
+    runner = PolicyRunner(files.torchscript)
+    runner.spec = {**runner.spec, "brake_decel": 2.0}  # as deploy_spec writes it for arm_drive "ramp"
+    tcp = np.array([[-0.30, 0.0, 0.10], [0.40, 0.0, 0.20]])
+    vel = np.array([[0.0, 0.0, -0.4], [0.0, 0.0, 0.4]])  # stopping distance 0.16 / 4 = 0.04 m
+    action = np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    # arm 0 down: z 0.10 - 0.2 = -0.10, bound 0.02 + 0.04 = 0.06; arm 1 up: 0.40 -> 0.32 - 0.04 = 0.28.
+    np.testing.assert_allclose(runner.tcp_targets(tcp, vel, action), [[-0.30, 0.0, 0.06], [0.40, 0.0, 0.28]],
+                               atol=1e-12)
+    # Already inside the braking zone: the bound stops at the TCP (no pull backwards).
+    np.testing.assert_allclose(runner.tcp_targets(np.array([[-0.30, 0.0, 0.04], [0.40, 0.0, 0.30]]), vel, action),
+                               [[-0.30, 0.0, 0.04], [0.40, 0.0, 0.30]], atol=1e-12)
+
+
 def test_build_tokens_hide_partner_arm():
     # 1 world, 2 slots: arm 0 = [1, 2, 3, 4, 5, 6, 0.07], arm 1 = [7, 8, 9, 1, 2, 3, 0.03]; slot 1 empty.
     g = torch.Generator().manual_seed(0)
