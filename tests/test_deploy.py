@@ -18,7 +18,7 @@ import pytest
 import torch
 import warp as wp
 
-from bimanual_newton import EnvConfig, make_env
+from bimanual_newton import EnvConfig, make_env, spaces
 from bimanual_newton.deploy import INPUT_NAMES, PolicyRunner, build_tokens, load_exported
 from scenes.layout import FINGER_Q
 from tools import export_policy
@@ -209,6 +209,27 @@ def test_tcp_targets_under_the_ramp_drive_by_hand(files):
     # Already inside the braking zone: the bound stops at the TCP (no pull backwards).
     np.testing.assert_allclose(runner.tcp_targets(np.array([[-0.30, 0.0, 0.04], [0.40, 0.0, 0.30]]), vel, action),
                                [[-0.30, 0.0, 0.04], [0.40, 0.0, 0.30]], atol=1e-12)
+
+
+@pytest.mark.parametrize("yaml, symmetry", [("toy: {task: {hide_partner_arm: true}}\n", "none"),
+                                            ("network: {hide_partner: true}\n", "both")])
+def test_a_human_robot_export_ignores_the_partner_arm(tmp_path, files, states, yaml, symmetry):
+    """A human-robot checkpoint (the env hides arm 1, or the networks do) exports an actor whose arm-0
+    action does not depend on arm 1's TCP, velocity or fingers; the same export of an ordinary
+    checkpoint does (the test can tell)."""
+    (tmp_path / "hr.yaml").write_text(TINY_YAML + yaml)
+    args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir", str(tmp_path / "run"),
+                       "--config", str(tmp_path / "hr.yaml"), "--symmetry", symmetry])
+    checkpoint = build_runner(build_configs(args)).save(str(tmp_path / "hr.pt"))
+    export_policy.main([checkpoint, "--format", "torchscript", "--out", str(tmp_path / "hr_policy.pt")])
+    good = states[0].pieces[0]
+    moved = {**good, "tcp_pos": good["tcp_pos"] + np.array([[0.0, 0.0, 0.0], [0.05, -0.05, 0.03]]),
+             "tcp_vel": good["tcp_vel"] + np.array([[0.0, 0.0, 0.0], [0.1, 0.0, -0.1]]),
+             "finger_width": np.array([good["finger_width"][0], 0.5 * good["finger_width"][1] + 0.005])}
+    for path, hidden in ((str(tmp_path / "hr_policy.pt"), True), (files.torchscript, False)):
+        runner = PolicyRunner(path)
+        arm0 = [runner(**pieces).action[: spaces.ARM_ACTION_DIM] for pieces in (good, moved)]
+        assert np.allclose(*arm0, atol=1e-6) == hidden, path
 
 
 def test_build_tokens_hide_partner_arm():
