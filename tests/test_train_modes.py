@@ -59,7 +59,8 @@ def test_cuda_graph_under_torchrun_is_refused_before_the_env_is_built(tmp_path, 
     monkeypatch.setattr(cli, "make_training_env", lambda *a: built.append(a))
     configs = cli.build_configs(cli.parse_args(["--env", "toy", "--device", "cpu", "--update-mode", "cuda_graph",
                                                 "--log-dir", str(tmp_path)]))
-    with pytest.raises(ValueError, match="--update-mode cuda_graph is for one process"):
+    with pytest.raises(ValueError, match="SACConfig.update_mode 'cuda_graph' is for one process; use 'eager' or "
+                                         "'auto' under torchrun"):
         cli.build_runner(configs, Distributed(rank=0, world_size=2))
     assert built == []
 

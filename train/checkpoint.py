@@ -64,7 +64,7 @@ def read_checkpoint(path: str, device="cpu") -> dict:
     """The train.sac checkpoint at ``path`` as saved (configs upgraded), or :class:`CheckpointError`
     saying why it is not one (:func:`load_checkpoint_file`)."""
     state = load_checkpoint_file(path, device)
-    missing = [k for k in REQUIRED_KEYS if not isinstance(state, dict) or k not in state]
+    missing = [k for k in REQUIRED_KEYS if k not in state]
     if missing:
         raise CheckpointError(f"checkpoint {path} is not a train.sac checkpoint: it has no {', '.join(missing)}")
     upgrade_configs(state.get("configs") or {})

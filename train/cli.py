@@ -32,7 +32,7 @@ from .networks import ATTENTION_MODES, NetworkConfig
 from .relabel import MOVED_RULES, RELABEL_MODES, RelabelConfig
 from .replay import Batch, ReplayBuffer, ReplayConfig
 from .runner import BEST_NAME, CHECKPOINT_NAME, NonFiniteLosses, Runner, TrainConfig, update_budget, updates_for_ratio
-from .sac import COMPILE_MODES, SAC, UPDATE_MODES, SACConfig
+from .sac import COMPILE_MODES, SAC, UPDATE_MODES, SACConfig, check_one_process
 from .symmetry import SYMMETRY_MODES
 
 SECTIONS = {"train": TrainConfig, "sac": SACConfig, "network": NetworkConfig, "replay": ReplayConfig,
@@ -44,10 +44,11 @@ FLAGS = {  # section -> {config field: flag}; the flag's argparse dest is its na
               "updates_per_iteration": "--updates-per-iteration",
               "replay_ratio": "--replay-ratio", "log_every": "--log-every",
               "checkpoint_minutes": "--checkpoint-minutes", "eval_every": "--eval-every",
-              "eval_objects": "--eval-objects", "demos": "--demos", "demo_refresh": "--demo-refresh", "eval_gap": "--eval-gap", "eval_opposite": "--eval-opposite",
+              "eval_objects": "--eval-objects", "eval_gap": "--eval-gap", "eval_opposite": "--eval-opposite",
+              "demos": "--demos", "demo_refresh": "--demo-refresh",
               "max_nonfinite_streak": "--max-nonfinite-streak", "overlap_collection": "--overlap-collection"},
-    "sac": {"batch_size": "--batch-size", "compile": "--compile", "bf16": "--bf16", "tf32": "--tf32", "demo_fraction": "--demo-fraction", "compile_mode": "--compile-mode",
-            "fused_adam": "--fused-adam", "update_mode": "--update-mode", "target_entropy": "--target-entropy",
+    "sac": {"batch_size": "--batch-size", "compile": "--compile", "bf16": "--bf16", "tf32": "--tf32",
+            "demo_fraction": "--demo-fraction", "compile_mode": "--compile-mode", "fused_adam": "--fused-adam", "update_mode": "--update-mode", "target_entropy": "--target-entropy",
             "log_alpha_clamp": "--log-alpha-clamp"},
     "network": {"symmetry": "--symmetry", "attention": "--attention"},
     "replay": {"capacity": "--capacity"},
@@ -291,8 +292,7 @@ def build_runner(configs: dict, distributed: Distributed | None = None) -> Runne
     own env, whose episodes are seeded ``seed + rank``."""
     train = configs["train"]
     d = distributed or Distributed()
-    if configs["sac"].update_mode == "cuda_graph" and d.active:  # before the env is built
-        raise ValueError("--update-mode cuda_graph is for one process; use eager or auto under torchrun")
+    check_one_process(configs["sac"], d.active)  # before the env is built
     torch.manual_seed(train.seed)
     if train.torch_threads > 0:
         torch.set_num_threads(train.torch_threads)
@@ -327,6 +327,11 @@ def main(argv=None):
         except (ValueError, TypeError) as e:
             raise type(e)(with_flag(str(e))) from None
     distributed, device = init_distributed(configs["train"].device)
+    with one_line_errors(PROG):
+        try:
+            check_one_process(configs["sac"], distributed.active)
+        except ValueError as e:
+            raise ValueError(with_flag(str(e))) from None
     if device is not None:
         configs["train"] = dataclasses.replace(configs["train"], device=device)
     try:

@@ -39,10 +39,10 @@ import torch
 from bimanual_newton import EnvConfig, make_env
 from bimanual_newton.cli import ArgumentParser, one_line_errors
 from bimanual_newton.cli import add_common_args, add_scene_args, add_sim_args, configure_warp, scene_config, sim_config
-from bimanual_newton.expert import ScriptedExpert
 from scenes.scene import SceneConfig
 
 from .checkpoint import load_checkpoint_file, upgrade_configs
+from .demos import expert_for
 from .evaluation.clips import pick_clips, recorded_bodies, save_clips
 from .evaluation.plots import plot_tables
 from .evaluation.strata import Counts, evaluate_strata
@@ -84,14 +84,8 @@ def checkpoint_policy(path: str, state: dict, device) -> Callable:
 
 
 def expert_policy(env) -> Callable:
-    """The scripted expert as ``policy(obs)`` with its ``reset(mask=None)``."""
-    expert = ScriptedExpert(env)
-
-    def act(obs):
-        return expert.act(obs)
-
-    act.reset = expert.reset
-    return act
+    """The scripted expert as ``policy(obs)`` with its ``reset(mask=None)`` (:func:`train.demos.expert_for`)."""
+    return expert_for(env)
 
 
 def evaluation_config(base: EnvConfig, objects: list[int], gap: float, seed: int) -> EnvConfig:

@@ -298,7 +298,11 @@ class PPOTrainer:
 def read_ppo_checkpoint(path: str, device="cpu") -> dict:
     """A train.ppo checkpoint read safely (:func:`train.checkpoint.load_checkpoint_file`); ValueError
     (one line) for one of another algorithm."""
-    state = load_checkpoint_file(path, device)
+    return checked_ppo_state(load_checkpoint_file(path, device), path)
+
+
+def checked_ppo_state(state: dict, path: str) -> dict:
+    """``state``, or ValueError (one line) when it is no train.ppo checkpoint."""
     if state.get("algorithm") != ALGORITHM:
         raise ValueError(f"{path} is not a train.ppo checkpoint (algorithm {state.get('algorithm')!r})")
     return state
@@ -315,9 +319,7 @@ def load_ppo_policy(path: str, device: str | torch.device = "cpu") -> Callable[[
 def ppo_policy_from_state(state: dict, device: str | torch.device = "cpu",
                           path: str = "checkpoint") -> Callable[[Observation], torch.Tensor]:
     """:func:`load_ppo_policy` of a checkpoint already read (``path`` names it in errors)."""
-    if state.get("algorithm") != ALGORITHM:
-        raise ValueError(f"{path} is not a train.ppo checkpoint (algorithm {state.get('algorithm')!r})")
-    configs = state["configs"]
+    configs = checked_ppo_state(state, path)["configs"]
     network = config_from_dict(PPONetworkConfig, configs["network"], "PPONetworkConfig")
     k = configs["env"]["scene"]["max_objects"]
     cfg = actor_config(network)

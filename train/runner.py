@@ -203,12 +203,12 @@ class Runner:
         """The demo replay (``TrainConfig.demos``; None: none)."""
         self._expert = None
         self.slots = env.max_objects
-        self.learned = False
-        self._update_credit = 0.0
-        self._losses: dict[str, torch.Tensor] = {}
-        """Whether this process has run an iteration's updates (a resumed run's replay starts empty)."""
         """Token slots the learner runs (:meth:`update_slots`): the first ones, holding every active
         slot of the observation acted on and of every stored transition."""
+        self.learned = False
+        """Whether this process has run an iteration's updates (a resumed run's replay starts empty)."""
+        self._update_credit = 0.0  # updates owed but not yet run (:meth:`updates_due`)
+        self._losses: dict[str, torch.Tensor] = {}  # the last update's
 
     # --- loop -----------------------------------------------------------------------
     def collect(self, obs):

@@ -123,14 +123,19 @@ class SACConfig:
                 raise ValueError(f"SACConfig.{name} must be >= 1, got {getattr(self, name)}")
 
 
+def check_one_process(config: SACConfig, distributed: bool):
+    """An explicit ``cuda_graph`` update under torchrun is refused (the gradient all-reduce is not captured)."""
+    if config.update_mode == "cuda_graph" and distributed:
+        raise ValueError("SACConfig.update_mode 'cuda_graph' is for one process; use 'eager' or 'auto' under torchrun")
+
+
 def resolve_update_mode(config: SACConfig, device: torch.device, distributed: bool) -> tuple[str, str]:
     """(the update mode that runs, why) for ``config.update_mode`` on ``device``, under torchrun or not.
 
     auto is the fastest exact mode measured (benchmarks/RESULTS.md): the CUDA graph on one CUDA
     device; eager on the CPU (nothing to capture), under torchrun (the gradient all-reduce is not
     captured) and with torch.compile's reduce-overhead mode (graphs of its own)."""
-    if config.update_mode == "cuda_graph" and distributed:
-        raise ValueError("SACConfig.update_mode 'cuda_graph' is for one process; use 'eager' or 'auto' under torchrun")
+    check_one_process(config, distributed)
     if config.update_mode != "auto":
         return config.update_mode, "asked"
     if device.type != "cuda":
