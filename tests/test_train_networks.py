@@ -181,6 +181,20 @@ def test_attention_by_hand_equals_the_fused_kernel(symmetry):
         NetworkConfig(attention="flash")
 
 
+@pytest.mark.parametrize("mode,slots,fused", [("auto", 2, False), ("auto", 8, False), ("auto", 9, True),
+                                               ("sdpa", 2, True), ("matmul", 9, False)])
+def test_which_attention_kernel_runs(monkeypatch, mode, slots, fused):
+    """auto is the softmax by hand up to 8 slots on every device (faster on the H100 too), fused above;
+    sdpa and matmul are what they say at any size. Counted by wrapping torch's fused kernel."""
+    calls = []
+    fused_kernel = torch.nn.functional.scaled_dot_product_attention
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention",
+                        lambda *a, **k: calls.append(1) or fused_kernel(*a, **k))
+    attention = MaskedSelfAttention(16, 2, mode)
+    attention(torch.randn(3, slots, 16), torch.ones(3, slots, dtype=torch.bool))
+    assert bool(calls) == fused
+
+
 def test_a_resume_may_change_how_attention_is_computed_only():
     from train.checkpoint import config_changes
 

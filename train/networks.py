@@ -50,10 +50,9 @@ class NetworkConfig:
     position_scale: float = 10.0
     """Positions and finger widths enter the networks in units of 1 / this metre (10: decimetres)."""
     attention: str = "auto"
-    """How attention is computed: auto (fused ``scaled_dot_product_attention`` on CUDA, the softmax by
-    hand on the CPU, where the fused kernel costs far more at K <= 16), sdpa or matmul (either one on
-    every device). The same function: a speed choice (on an H100, 2 slots ran 14 updates/s with sdpa
-    against 96 for 1 slot, which skips attention; matmul is the candidate to time there)."""
+    """How attention is computed: auto (the softmax by hand at up to ``BY_HAND_SLOTS`` token slots, where
+    it is the faster one on the CPU and on CUDA, fused ``scaled_dot_product_attention`` above), sdpa or
+    matmul (either one at every size). The same function: a speed choice."""
     hide_partner: bool = False
     """Human-robot mode (paper Sec. IV-D): the actor sees its partner arm's state as zeros. Applied
     to each of the actor's passes after the mirror map, so in the shared actor's mirrored pass too
@@ -121,6 +120,17 @@ class TokenFeatures(nn.Module):
         return torch.cat((x, self.position_scale * rel), -1)
 
 
+BY_HAND_SLOTS = 8
+"""Up to this many token slots ``auto`` attention is the softmax by hand. Measured at batch 4096 (H100,
+TF32, CUDA graph): 2 slots 26.2 updates/s by hand against 14.0 fused, 8 slots 12.1 against 8.6; on
+the CPU the fused kernel costs far more at K <= 16."""
+
+
+def attention_by_hand(mode: str, slots: int) -> bool:
+    """Whether attention over ``slots`` keys runs as the softmax by hand (else the fused kernel)."""
+    return mode == "matmul" or (mode == "auto" and slots <= BY_HAND_SLOTS)
+
+
 class MaskedSelfAttention(nn.Module):
     """Multi-head self-attention whose keys are restricted to active slots."""
 
@@ -136,8 +146,7 @@ class MaskedSelfAttention(nn.Module):
         if k == 1:  # softmax over one key (always attendable, see TokenEncoder) is 1: y = v
             return self.out(F.linear(x, self.qkv.weight[2 * w :], self.qkv.bias[2 * w :]))
         q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        if self.mode == "matmul" or (self.mode == "auto" and x.device.type == "cpu"):
-            # The same softmax(q k^T / sqrt(d)) v by hand: CPU's fused kernel costs far more at K <= 16.
+        if attention_by_hand(self.mode, k):  # the same softmax(q k^T / sqrt(d)) v
             scores = (q @ key.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
             y = scores.masked_fill(~attend[:, None, None, :], float("-inf")).softmax(-1) @ v
         else:
