@@ -76,18 +76,19 @@ class CurriculumToyEnv(ToyEnv):
         return out
 
 
-def scripted_eval_runner(tmp_path, env_class=ToyEnv):
+def scripted_eval_runner(tmp_path, env_class=ToyEnv, side_env=False):
     """A runner on 16 one-block toy worlds (2 slots) whose agent acts by the scripted solver on even worlds and
     stands still on odd ones (idle: truncated after 10 steps), so episodes end at many steps, some
-    successes, some not."""
+    successes, some not. It evaluates in the training env unless ``side_env``."""
     runner = tiny_runner(tmp_path)
+    runner.train = dataclasses.replace(runner.train, side_env=side_env)
     config = dataclasses.replace(runner.env.config, num_objects=1)
     env = env_class(16, "cpu", config)
     runner.env = env
     runner.replay = ReplayBuffer(ReplayConfig(capacity=1024), env.num_envs, env.max_objects, "cpu")
 
     def act(tokens, mask, deterministic=False):
-        actions = scripted_actions(env._obs, config)
+        actions = scripted_actions(runner.outside_env()._obs, config)
         actions[1::2] = 0.0
         return actions
 
@@ -133,6 +134,43 @@ def test_evaluation_leaves_curriculum_and_statistics_unchanged(tmp_path):
                                 (env.curriculum, env.curriculum_stats, env.episode_stats)):
         assert torch.equal(saved, now), f"evaluation changed env.{name}"
     assert env.curriculum_values["table_gap"] == pytest.approx(float(before[0][0]))
+
+
+@pytest.mark.parametrize("side_env", [True, False])
+def test_evaluation_in_a_side_env_leaves_the_training_worlds_running(tmp_path, side_env):
+    """TrainConfig.side_env (default): the evaluation steps a second env of the same class and config,
+    at the training curricula; the training worlds keep their episodes (step counters, observation) and
+    the replay its open episodes. False: the training env runs it, so its worlds restart. Both count
+    the same table from the same random state."""
+    runner, env = scripted_eval_runner(tmp_path, CurriculumToyEnv, side_env=side_env)
+    obs = env.reset()
+    for _ in range(7):  # mid-episode: no world of the scripted solver or the idle ones has ended yet
+        obs = runner.collect(obs)
+    env.curriculum[0] = 0.123  # a training curriculum the side env must take over
+    steps, tokens, open_rows = env.episode_step.clone(), obs.tokens.clone(), runner.replay._t.clone()
+    eval_env = runner.outside_env()
+    assert (eval_env is env) != side_env and type(eval_env) is CurriculumToyEnv
+    assert float(eval_env.curriculum[0]) == pytest.approx(0.123)
+    eval_env.generator.manual_seed(11)
+    env.steps_taken = 0
+    table = runner.evaluate(check_every=4)
+    assert table[..., 1].sum() == 16 and 0 < table[..., 0].sum() < 16
+    if side_env:
+        assert env.steps_taken == 0, "the training env was stepped"
+        assert torch.equal(env.episode_step, steps) and torch.equal(env._obs.tokens, tokens)
+        assert torch.equal(runner.replay._t, open_rows), "the replay's open episodes were cut"
+        assert runner.restart_if_stepped(obs) is obs
+    else:
+        assert env.steps_taken > 0 and not torch.equal(env.episode_step, steps)
+        env.episode_step.fill_(5)
+        runner.restart_if_stepped(obs)
+        assert not env.episode_step.any(), "after an evaluation in the training env its worlds restart"
+    # The same episodes in the training env itself: the same table.
+    (tmp_path / "reference").mkdir()
+    reference, _ = scripted_eval_runner(tmp_path / "reference", CurriculumToyEnv)
+    reference.env.curriculum[0] = 0.123
+    reference.env.generator.manual_seed(11)
+    assert torch.equal(reference.evaluate(check_every=4), table)
 
 
 # --- what is stored at episode ends ---------------------------------------------------

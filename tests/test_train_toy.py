@@ -181,13 +181,14 @@ def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
     assert best["counters"]["env_steps"] == max(evals, key=lambda e: e[0])[1]
     env = runner.env
     stats = env.episode_stats.clone()
-    runner.agent.act = lambda tokens, mask, deterministic=False: scripted_actions(env._obs, env.config)
+    steps = env.episode_step.clone()
+    runner.agent.act = lambda tokens, mask, deterministic=False: scripted_actions(runner.outside_env()._obs, env.config)
     table = runner.evaluate()
     assert table[..., 1].sum() == 32 and table[..., 0].sum() == 32
     assert table[1, :2, 1].sum() == 32 and table[1, 1, 1] > table[1, 0, 1] > 0  # opposite goals at 0.8
     assert torch.equal(env.episode_stats, stats)
-    # The replay cut its episodes at the evaluation's reset: the next step starts a new one.
-    assert (runner.replay._t == 0).all()
+    # It ran in the side env (TrainConfig.side_env): the training worlds are mid-episode as they were.
+    assert torch.equal(env.episode_step, steps) and steps.any()
 
 
 def test_best_checkpoint_keeps_the_best_evaluation_of_each_curriculum_stage(tmp_path):

@@ -85,8 +85,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resume", metavar="PATH", help="continue from a checkpoint (networks, optimisers, alpha, "
                    "curriculum, RNG, counters; the replay refills)")
     p.add_argument("--symmetry", choices=SYMMETRY_MODES, help="default both")
-    p.add_argument("--attention", choices=ATTENTION_MODES, help="auto (default: fused on CUDA, by hand on the "
-                   "CPU), sdpa or matmul: how attention is computed (a speed choice, the same function)")
+    p.add_argument("--attention", choices=ATTENTION_MODES, help="auto (default: the softmax by hand up to 8 "
+                   "slots, fused above), sdpa or matmul: how attention is computed (a speed choice, the same function)")
     p.add_argument("--relabel", choices=RELABEL_MODES, help="default object")
     p.add_argument("--moved-rule", choices=MOVED_RULES, help="object relabelling keeps hindsight goals of objects that "
                    "moved from t to t' (window, default) or moved in step t or are at their goal (step)")

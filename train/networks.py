@@ -121,9 +121,8 @@ class TokenFeatures(nn.Module):
 
 
 BY_HAND_SLOTS = 8
-"""Up to this many token slots ``auto`` attention is the softmax by hand. Measured at batch 4096 (H100,
-TF32, CUDA graph): 2 slots 26.2 updates/s by hand against 14.0 fused, 8 slots 12.1 against 8.6; on
-the CPU the fused kernel costs far more at K <= 16."""
+"""Up to this many token slots ``auto`` attention is the softmax by hand: the faster one there on an
+H100 at batch 4096 and on the CPU (benchmarks/RESULTS.md, "The learner")."""
 
 
 def attention_by_hand(mode: str, slots: int) -> bool:

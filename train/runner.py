@@ -93,6 +93,12 @@ class TrainConfig:
     demo_refresh: int = 0
     """With ``demos``: collect them again every this many iterations (the oldest replaced), so the
     demonstrations follow the curricula as they move (0: once)."""
+    side_env: bool = True
+    """Evaluate and collect demonstrations in a second env of the training env's class, size and
+    config (built on first use, at the training curricula), so the training worlds never restart
+    mid-run: a restart of every world hands the success statistics and the curricula a cohort of
+    quick episodes first (at 4096 worlds the window after each evaluation logged success 1.000).
+    False: in the training env, restarted afterwards (no second env's memory)."""
     torch_threads: int = 1
     """CPU threads for torch ops (1: no spin-waiting on a shared CPU; 0: torch's default)."""
     max_nonfinite_streak: int = 20
@@ -202,6 +208,7 @@ class Runner:
         self.demos = demo_replay(train.demos, env, self.device) if train.demos > 0 else None
         """The demo replay (``TrainConfig.demos``; None: none)."""
         self._expert = None
+        self._side_env = None  # :meth:`outside_env`, built on first use
         self.slots = env.max_objects
         """Token slots the learner runs (:meth:`update_slots`): the first ones, holding every active
         slot of the observation acted on and of every stored transition."""
@@ -281,12 +288,31 @@ class Runner:
         """One learner update from the replay (the algorithm makes its own batch: :meth:`SAC.update`)."""
         return self.agent.update(self.replay, self.generator, slots=self.slots, demos=self.demos)
 
+    def outside_env(self) -> VecEnv:
+        """The env evaluation and demo collection step (``TrainConfig.side_env``): a second env like
+        the training env, its curricula set to the training env's each time, or the training env."""
+        if not self.train.side_env:
+            return self.env
+        env = self.env
+        if self._side_env is None:
+            self._side_env = type(env)(env.num_envs, str(env.torch_device), env.config)
+        with torch.no_grad():
+            self._side_env.curriculum.copy_(env.curriculum)
+        return self._side_env
+
+    def restart_if_stepped(self, obs):
+        """After evaluation or demo collection: a fresh start of every training world when they ran
+        in the training env (its worlds were reset), else the training observation as it was."""
+        return self.env.reset() if self._side_env is None else obs
+
     def collect_demos(self) -> int:
-        """Fill the demo replay with the expert (:func:`train.demos.collect_demos`); env steps taken.
-        The caller resets the env afterwards."""
+        """Fill the demo replay with the expert (:func:`train.demos.collect_demos`) in
+        :meth:`outside_env`; env steps taken. Then :meth:`restart_if_stepped`."""
+        env = self.outside_env()
         if self._expert is None:
-            self._expert = expert_for(self.env)
-        return collect_demos(self.env, self.demos, self._expert, self.train.demos, cut=self.replay)
+            self._expert = expert_for(env)
+        return collect_demos(env, self.demos, self._expert, self.train.demos,
+                             cut=self.replay if env is self.env else None)
 
     def updates_due(self) -> int:
         """This iteration's updates: ``updates_per_iteration`` scaled by the replay's fill until it
@@ -320,7 +346,7 @@ class Runner:
         start = last_log = last_ckpt = time.perf_counter()
         if self.demos is not None:  # a resumed run refills them too; their time is training time
             self.collect_demos()
-            obs = self.env.reset()
+            obs = self.restart_if_stepped(obs)
         base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
         losses, scalars = {}, {}
         try:
@@ -345,12 +371,12 @@ class Runner:
                 self.iteration += 1
                 if self.demos is not None and cfg.demo_refresh > 0 and self.iteration % cfg.demo_refresh == 0:
                     self.collect_demos()
-                    obs = self.env.reset()
+                    obs = self.restart_if_stepped(obs)
                 if cfg.eval_every > 0 and self.iteration % cfg.eval_every == 0:
                     eval_start = time.perf_counter()
                     self.eval_table = self.evaluate()
                     self.keep_best(self.eval_table)
-                    obs = self.env.reset()
+                    obs = self.restart_if_stepped(obs)
                     start += time.perf_counter() - eval_start  # evaluation is not training time
                     last_log += time.perf_counter() - eval_start
                 now = time.perf_counter()
@@ -373,11 +399,12 @@ class Runner:
 
     @torch.no_grad()
     def evaluate(self, check_every: int = 16) -> torch.Tensor:
-        """One episode per world with the deterministic policy, on the training env
+        """One episode per world with the deterministic policy, in :meth:`outside_env`
         (:func:`train.evaluation.first_episodes`, the code ``python -m train.evaluate`` counts with).
 
-        Restarts every world (``env.reset()``); the replay ends its running episodes there, so no
-        "future" step crosses the cut, and nothing of the evaluation is stored. Stops once every
+        Restarts every world of that env (``env.reset()``); when it is the training env the replay
+        ends its running episodes there, so no "future" step crosses the cut (the caller restarts the
+        training worlds, :meth:`restart_if_stepped`). Nothing of the evaluation is stored. Stops once every
         world has finished its first episode, read every ``check_every`` steps (one host sync each;
         0: always ``max_episode_length`` steps): later steps would count nothing. The env's
         ``curriculum``, ``episode_stats`` and ``curriculum_stats`` are restored afterwards (the
@@ -386,8 +413,9 @@ class Runner:
         (successes, episodes), each world's first episode counted once; ``eval_steps`` is the
         number of env steps it took.
         """
-        env = self.env
-        self.replay.end_episodes()
+        env = self.outside_env()
+        if env is self.env:
+            self.replay.end_episodes()
 
         def policy(obs):
             return self.agent.act(obs.tokens, obs.object_mask, deterministic=True)
