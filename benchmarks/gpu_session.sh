@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [speed|train_bg|watch|refactor|experts|experts_quick|sacspeed|toy|core|one|mini|diff|sac|learn|overlap|soak|finetune|redesign|options]
+# Usage: bash benchmarks/gpu_session.sh [speed|train_bg|watch|expert_curriculum|table2|refactor|experts|experts_quick|sacspeed|toy|core|one|mini|diff|sac|learn|overlap|soak|finetune|redesign|options]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -165,7 +165,21 @@ if [ "$mode" = "watch" ]; then
   # Issue 27: wait WATCH_S seconds (the machine stays held), then the training log and metrics under $OUT.
   sleep ${WATCH_S:-540}; grep -v "^Module" /tmp/sac.log | tail -${WATCH_LINES:-30}
   cp /tmp/sac.log "$OUT/sac.log"; [ -f /tmp/sac/metrics.jsonl ] && cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"
+  # The curves now, while the machine is held (the last run's log did not survive the machine).
+  [ -f /tmp/sac/metrics.jsonl ] && python -m tools.plot_training /tmp/sac --out "$OUT/sac_curves.png" 2>&1 | tail -1
   nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
+fi
+if [ "$mode" = "expert_curriculum" ]; then
+  # Issue 29: the scripted expert as the policy of a training-style run at 4096 worlds drives the curricula from
+  # 1 block at gap 0.10 towards 8 blocks at 0.30 (a line per 30 s; JSON lines and the PNG under $OUT).
+  timeout 580 python -m benchmarks.expert_curriculum --device cuda --num-envs 4096 --max-minutes "${EC_MINUTES:-8.5}" \
+    --out "$OUT/expert_curriculum.jsonl" --png "$OUT/expert_curriculum.png" 2>&1 | grep -v "^Module" | tail -25
+fi
+if [ "$mode" = "table2" ]; then
+  # Issue 29: Table II of the scripted expert at gap 0.30, TABLE_OBJECTS blocks per call (e.g. 1,2,3 then 4,5 then 6
+  # then 7 then 8: each call must fit 10 minutes; 4 blocks took ~70 s at 4096 worlds, 8 take longest).
+  timeout 560 python -m train.evaluate --expert --device cuda --num-envs 4096 --episodes 1024 --gap 0.30 \
+    --objects "${TABLE_OBJECTS:-1,2,3}" --out "$OUT/table2_${TABLE_OBJECTS:-1,2,3}" 2>&1 | grep -v "^Module" | tail -30
 fi
 if [ "$mode" = "overlap" ]; then
   # Issue 21 item 3: the env's share of an iteration while training at 4096 worlds (default update budget; the
