@@ -1,10 +1,10 @@
-"""How fast can the Panda's TCP move at all? The joint-speed ceiling over the workspace (issue 10 item 5).
+"""How fast can the Panda's TCP move at all? The joint-speed ceiling over the workspace.
 
 For TCP positions on a grid in front of one arm (its base frame: forward = along the tables, lateral
 = across the gap, hand pointing down, solved by DLS IK from the ready pose), the largest TCP speed
 along each axis with the hand's orientation held and every joint within its datasheet speed: a linear
 program over the arm's 7 joint rates (SciPy), or the minimum-norm joint rates without SciPy. Printed
-per 0.1 s control step, the unit of issue 10's target of 0.15 m per full-action step.
+per 0.1 s control step, the unit of the target of 0.15 m per full-action step.
 
     python -m benchmarks.arm_speed_ceiling
 """

@@ -39,11 +39,11 @@ def _record(env, act, steps: int) -> dict[str, np.ndarray]:
 
 def record(steps: int = 30, link_collisions: bool | None = None, ready_starts: bool = False) -> dict[str, np.ndarray]:
     """``link_collisions`` overrides ``PandaConfig.link_collisions`` (None: the default);
-    ``ready_starts``: every episode starts at READY_Q with no block in a hand (the starts before issue 10)."""
+    ``ready_starts``: every episode starts at READY_Q with no block in a hand (the older starts)."""
     from dataclasses import replace
 
     from bimanual_newton import EnvConfig, make_env
-    from bimanual_newton.expert import ScriptedExpert
+    from bimanual_newton.expert.scripted import ScriptedExpert
     from tools.demo import task_config
 
     def scene(config):
@@ -93,7 +93,7 @@ def main(argv=None):
     parser.add_argument("--link-collisions", choices=("on", "off"), default=None,
                         help="override PandaConfig.link_collisions (compare versions with different defaults)")
     parser.add_argument("--starts", choices=("reference", "ready"), default="reference",
-                        help="ready: READY_Q starts, none in the hand (compare with commits before issue 10's item 4)")
+                        help="ready: READY_Q starts, none in the hand (compare with commits before the random and in-hand starts)")
     args = parser.parse_args(argv)
     data = record(args.steps, None if args.link_collisions is None else args.link_collisions == "on",
                   ready_starts=args.starts == "ready")

@@ -1,4 +1,4 @@
-"""SAC update throughput (issues 11 and 21): updates/s at a given batch, per update variant.
+"""SAC update throughput: updates/s at a given batch, per update variant.
 
 The replay is filled from the toy env (pure torch, the sim's exact observation layout, 8 slots of
 which ``--active`` blocks are active), so the numbers are the learner's alone; the update runs the
@@ -27,7 +27,7 @@ from train.replay import trim_slots
 
 GRAPH = ["--update-mode", "cuda_graph"]
 VARIANTS = {
-    "fp32-all": ["--tf32", "off"],  # the default before issue 27 (with --all-slots: every slot)
+    "fp32-all": ["--tf32", "off"],  # eager fp32 (with --all-slots: every slot, no slot trimming)
     "fp32": ["--tf32", "off"],
     "eager": [],
     "bf16": ["--bf16"],
@@ -124,7 +124,7 @@ def main(argv=None):
     p.add_argument("--symmetry", default="both")
     p.add_argument("--relabel", default="object")
     p.add_argument("--active", type=int, nargs="+", default=[8], help="active blocks of the 8 slots, one run each")
-    p.add_argument("--all-slots", action="store_true", help="run all 8 slots (the learner before issue 27)")
+    p.add_argument("--all-slots", action="store_true", help="run all 8 slots (no trimming to the active ones)")
     p.add_argument("--fill-steps", type=int, default=50)
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--updates", type=int, default=200)

@@ -46,9 +46,9 @@ from bimanual_newton.cli import (
     health_fields, one_line_errors, scene_config, sim_config, usage_error,
 )
 from bimanual_newton.config import TaskConfig
-from bimanual_newton.expert import ScriptedExpert
-from kernels.task import END_REASONS
-from scenes.scene import SceneConfig
+from bimanual_newton.expert.scripted import ScriptedExpert
+from scenes.config import SceneConfig
+from scenes.layout import END_REASONS
 from tools.demo import task_config
 
 PHASES = ("random", "expert")

@@ -7,7 +7,7 @@ along the axis per step, how far the TCP came back from its farthest point, the 
 over the datasheet limit at any substep, and the ceiling: the fastest TCP speed along the axis, hand
 orientation held, with every joint within the IK's speed cap (minimum-norm joint rates, and the best
 use of the arm's redundancy when SciPy is installed), from a finite-difference Jacobian of the TCP.
-Issue 10 item 5 asks for >= 0.15 m per full-action step with <= 1 cm overshoot.
+The target: >= 0.15 m per full-action step with <= 1 cm overshoot.
 
     python -m benchmarks.step_response [--arm-drive step|ramp] [--filter 1.0] [--full-steps 2]
 """
@@ -55,9 +55,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     import scenes.panda as panda
     from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
-    from scenes.scene import SceneConfig
+    from scenes.config import PandaConfig, SceneConfig
 
-    pcfg = panda.PandaConfig() if args.arm_drive is None else panda.PandaConfig(arm_drive=args.arm_drive)
+    pcfg = PandaConfig() if args.arm_drive is None else PandaConfig(arm_drive=args.arm_drive)
     action = ActionConfig() if args.filter is None else ActionConfig(target_filter=args.filter)
     cfg = EnvConfig(scene=SceneConfig(panda=pcfg), action=action,
                     task=TaskConfig(steps_per_object=1000, idle_steps=1000, start_pose="ready", start_in_hand_prob=0.0),

@@ -9,9 +9,9 @@ import warp as wp
 
 from kernels.ik import IKSolver, ik_solver, tcp_ik_targets, tcp_poses
 from scenes.panda import FLANGE_D, HAND_YAW, JOINT_LOWER, JOINT_UPPER, JOINT_VELOCITY_LIMIT, PANDA_DH, TCP_OFFSET
-from scenes.scene import NUM_ARMS
+from scenes.layout import NUM_ARMS
 
-from .config import IKConfig  # noqa: F401 (re-exported; defined with the other configs)
+from .config import IKConfig
 from .sim import Simulation
 
 

@@ -123,11 +123,11 @@ class ActionConfig:
     """Low-pass weight of the new TCP target across control steps: w * new + (1 - w) * previous.
     1 (reference): every step's target is re-issued from the measured TCP, with no memory, so a
     full action asks for the whole 0.2 m; inside the step the joint drive smooths the motion.
-    0.5 was ours before (a first full action asked for 0.10 m)."""
+    Below 1 a first full action asks for less (0.5: 0.10 m)."""
     finger_mode: str = "incremental"
     """``"incremental"`` (reference): the finger action moves the finger target by
     ``finger_step`` per unit action and step, so a zero action holds what the hand holds.
-    ``"absolute"`` (ours before; the differentiable rollout's): action -1 .. 1 maps to a
+    ``"absolute"`` (the differentiable rollout's): action -1 .. 1 maps to a
     closed .. fully open finger target, so a zero action means a 4 cm opening."""
     finger_step: float = 0.01
     """Incremental mode: finger target change per control step at a full action [m per finger]."""
@@ -145,10 +145,9 @@ class ActionConfig:
     substep_ik: bool = False
     """Reference smoothing: inside each control step the TCP target moves from the hand towards the
     step's command by ``substep_smoothing`` of the rest every physics substep, with an IK solve per
-    substep from the current joints (each solve's joint step capped as the control step's). The arm
-    tracks faster (CPU, ready pose, full action: 0.076-0.090 vs 0.065 m per step across the gap, the
-    mean joint speed over a step at 0.85-1.0 of the datasheet's vs 0.63) for 20x the IK solves. Off:
-    one IK per control step and the joint drive smooths. Step arm drive only."""
+    substep from the current joints (each solve's joint step capped as the control step's): the arm
+    tracks faster for 20x the IK solves (measured in ``tests/test_substep_ik.py``). Off: one IK per
+    control step and the joint drive smooths. Step arm drive only."""
     substep_smoothing: float = 0.4
     """With ``substep_ik``: the share of the remaining way the target moves per substep (reference 0.4:
     99 % of the command after 9 substeps)."""
@@ -209,8 +208,7 @@ class TaskConfig:
     """(sx, sy): a goal is redrawn unless, for every other goal on its table, |dx| > sx or |dy| > sy
     (reference code: 0.24, 0.08 m; with the 20 cm block along x, resting goal blocks never touch)."""
     object_spacing: tuple[float, float] = (0.24, 0.08)
-    """(sx, sy) of the same rule for the initial blocks of one table. With ``object_yaw="noise"``
-    choose it at least the rotated footprint, or blocks may start overlapping."""
+    """(sx, sy) of the same rule for the initial blocks of one table (their yaw is 0 or pi, as the reference's)."""
     placement_tries: int = 100
     """Uniform candidates drawn per goal (and per initial block) before the placement of its table
     restarts; see ``placement_restarts``."""
@@ -225,11 +223,6 @@ class TaskConfig:
     at most ``air_goal_max_objects`` blocks lifts its goals (one per table) into the air."""
     air_goal_max_objects: int = 2
     """Episodes with more blocks than this get no air goal (reference 2)."""
-    object_yaw: str = "flip"
-    """Initial block yaw: ``"flip"`` (reference) 0 or pi with equal chance; ``"noise"`` uniform in
-    +-``object_yaw_noise``."""
-    object_yaw_noise: float = 0.3
-    """Yaw range of ``object_yaw="noise"`` about the across-the-gap axis."""
     base_position_noise: float = 0.02
     """Robot base offset (forward, left) per episode, uniform in +-this."""
     base_yaw_noise: float = 0.05
@@ -241,12 +234,6 @@ class TaskConfig:
     """In an in-hand episode with 2+ blocks, the chance that block 1 starts in the other hand (reference: 0.5)."""
     start_grasp_offset: float = 0.35
     """A held block's centre starts U(+-this * block length) from the TCP along the block (reference: 0.35)."""
-    table_split: str = "reference"
-    """How the blocks split between the tables. ``"reference"``: as the reference's rejection sampler
-    (each goal's table a fair coin and the whole set of positions redrawn until all are spaced, so even
-    splits are favoured; start tables flipped from the goal tables with the opposite-goal probability,
-    redrawn likewise). ``"coin"`` (ours before): each block's start table a fair coin, its goal on the
-    other table with the opposite-goal probability."""
     start_pose: str = "random"
     """Arm joint angles at the start of an episode: ``"random"`` (reference) one row per arm of a set
     of reachable configurations solved at start-up (``bimanual_newton.episodes.start_poses``);
@@ -300,17 +287,12 @@ class TaskConfig:
         if not 0.0 < lo <= hi <= 1.0 or any(v <= 0.0 for v in self.start_tcp_region):
             raise ValueError(f"TaskConfig.start_tcp_height must be 0 < low <= high <= 1 and start_tcp_region positive, "
                              f"got {self.start_tcp_height}, {self.start_tcp_region}")
-        if self.table_split not in ("reference", "coin"):
-            raise ValueError(f"TaskConfig.table_split must be 'reference' or 'coin', got {self.table_split!r}")
         _check_range("TaskConfig", "start_grasp_offset", self.start_grasp_offset, 0.0, 0.5)
         _check_range("TaskConfig", "start_clearance", self.start_clearance, 0.0, 0.1)
         if not 1 <= self.start_pose_tries <= 1000:
             raise ValueError(f"TaskConfig.start_pose_tries must be in [1, 1000], got {self.start_pose_tries}")
         if not 0 <= self.air_goal_max_objects <= 16:
             raise ValueError(f"TaskConfig.air_goal_max_objects must be in [0, 16], got {self.air_goal_max_objects}")
-        if self.object_yaw not in ("flip", "noise"):
-            raise ValueError(f"TaskConfig.object_yaw must be 'flip' or 'noise', got {self.object_yaw!r}")
-        _check_range("TaskConfig", "object_yaw_noise", self.object_yaw_noise, 0.0, 3.1416)
 
 
 OBJECTS_RULES = ("capped", "reference")

@@ -37,7 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from . import spaces
+from scenes import spaces
+from scenes.layout import NUM_ARMS
+
 from .mirror import canonical_quat
 
 SPEC_NAME = "deploy.json"
@@ -66,7 +68,7 @@ def build_tokens(tcp_pos: torch.Tensor, tcp_vel: torch.Tensor, finger_width: tor
     position, canonical quaternion and goal, all zeros for an empty slot."""
     robot = torch.cat((tcp_pos, tcp_vel, finger_width.unsqueeze(-1)), -1)  # (N, 2, 7)
     if hide_partner_arm:
-        robot = robot * robot.new_tensor([1.0, 0.0]).view(1, spaces.NUM_ARMS, 1)
+        robot = robot * robot.new_tensor([1.0, 0.0]).view(1, NUM_ARMS, 1)
     a = active.unsqueeze(-1)
     objects = torch.cat((block_pos * a, canonical_quat(block_quat) * a), -1)  # (N, K, 7)
     k = block_pos.shape[1]
@@ -208,7 +210,7 @@ class PolicyRunner:
         """(2, 3) TCP targets of an (8,) action (``kernels.actions.apply_actions_kernel``): TCP + clip(a) x
         max_step, low-pass filtered across calls, clipped per axis to the workspace; with the ramp drive
         the bound a TCP moves towards at speed v is pulled in by its stopping distance v^2 / (2 decel)."""
-        per_arm = np.asarray(action, np.float64).reshape(spaces.NUM_ARMS, spaces.ARM_ACTION_DIM)
+        per_arm = np.asarray(action, np.float64).reshape(NUM_ARMS, spaces.ARM_ACTION_DIM)
         delta = np.clip(per_arm[:, spaces.ACT_DELTA], -1.0, 1.0)
         raw = tcp_pos + delta * self.spec["max_step"]
         w = self.spec["target_filter"]
@@ -216,7 +218,7 @@ class PolicyRunner:
         target = w * raw + (1.0 - w) * previous
         out = np.empty_like(target)
         decel = self.spec["brake_decel"]
-        for arm in range(spaces.NUM_ARMS):
+        for arm in range(NUM_ARMS):
             lo, hi = self.workspace(arm, table_gap)
             if decel > 0.0:
                 v, p = tcp_vel[arm], tcp_pos[arm]
@@ -233,7 +235,7 @@ class PolicyRunner:
                      table_gap: float | None = None) -> dict[str, np.ndarray]:
         """The model's inputs (batch of one, padded to ``num_slots``, float32) from one state, or a
         ValueError naming the array and the bad value."""
-        arms = spaces.NUM_ARMS
+        arms = NUM_ARMS
         tcp_pos = _array("tcp_pos", tcp_pos, (arms, 3))
         tcp_vel = _array("tcp_vel", tcp_vel, (arms, 3))
         finger_width = _array("finger_width", finger_width, (arms,))

@@ -22,14 +22,15 @@ from kernels.observations import compute_observations, observation_layout, updat
 from kernels.reset import clear_solver_warmstart, episode_start, sample_episodes
 from kernels.safety import penalise_finger_forces
 from kernels.task import begin_episodes, block_goals, evaluate_task, task_rule
+from scenes import spaces
 from scenes.panda import PAD_HALF_HEIGHT
 from scenes.scene import build_scene
 
-from . import spaces
 from .actions import action_rule
 from .arm_ik import ArmIK, down_rotation_in_base
-from .buffers import EpisodeState, Observation, ObservationBuffers, StepOutputs
+from .buffers import EpisodeState, ObservationBuffers, StepOutputs
 from .config import EnvConfig
+from .contract import Observation
 from .curriculum import advance_curricula, curriculum_dict, curriculum_rules, initial_curriculum
 from .episodes import episode_sampling
 from .safety import force_rule

@@ -15,10 +15,11 @@ import warp as wp
 
 from kernels.ik import ik_solver, solve_start_poses
 from kernels.placement import MAX_OBJECTS
-from kernels.reset import FALLBACK_GOAL, FALLBACK_OBJECT, FALLBACK_START, SPLIT_COIN, SPLIT_REFERENCE, EpisodeSampling
+from kernels.reset import FALLBACK_GOAL, FALLBACK_OBJECT, FALLBACK_START, EpisodeSampling
 from scenes.layout import ARM_JOINTS, resting_height
 from scenes.panda import JOINT_LOWER, JOINT_UPPER, PAD_HALF_HEIGHT
-from scenes.scene import READY_Q, TABLE_GAP, SceneConfig, arm_base_xform
+from scenes.config import TABLE_GAP, SceneConfig
+from scenes.scene import READY_Q, arm_base_xform
 
 from .arm_ik import down_rotation_in_base
 from .config import EnvConfig
@@ -155,8 +156,6 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     p.gap_final = config.curriculum.gap_final
     p.base_position_noise = task.base_position_noise
     p.base_yaw_noise = task.base_yaw_noise
-    p.object_yaw_flip = 1 if task.object_yaw == "flip" else 0
-    p.object_yaw_noise = task.object_yaw_noise
     p.air_goal_prob = task.air_goal_prob
     p.air_goal_max_objects = task.air_goal_max_objects
     p.start_in_hand_prob = task.start_in_hand_prob
@@ -167,9 +166,8 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     p.placement_tries = task.placement_tries
     p.placement_restarts = task.placement_restarts
     p.placement_fallbacks = wp.zeros(3, dtype=wp.int32, device=device)
-    p.table_split = SPLIT_REFERENCE if task.table_split == "reference" else SPLIT_COIN
     for name, region, spacing in (("goal", task.goal_region, task.goal_spacing), ("object", task.object_region, task.object_spacing)):
-        table, extent = spaced_table(config, region, spacing) if task.table_split == "reference" else (np.ones((1, scene.max_objects + 1), np.float32), (0.0, 0.0))
+        table, extent = spaced_table(config, region, spacing)
         setattr(p, f"{name}_spaced", wp.array(table, dtype=wp.float32, device=device))
         setattr(p, f"{name}_spaced_extent", wp.vec2(*extent))
     p.start_second_in_hand_prob = task.start_second_in_hand_prob

@@ -26,9 +26,8 @@ from collections.abc import Mapping
 
 import torch
 
-from scenes.scene import NUM_ARMS
-
-from .spaces import (
+from scenes.layout import NUM_ARMS
+from scenes.spaces import (
     ACT_DELTA,
     ACT_FINGER,
     ARM_ACTION_DIM,

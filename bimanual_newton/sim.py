@@ -20,9 +20,11 @@ from kernels.diagnostics import accumulate_solver_health
 from kernels.drive import ARM_JOINTS, ProfileLimits, begin_arm_profile, follow_arm_profile
 from kernels.layout import TableLayout, apply_world_layout, hold_parked_objects, world_indices
 from scenes.panda import ARM_PROFILE_ACCELERATION, ARM_PROFILE_RESYNC, JOINT_VELOCITY_LIMIT
-from scenes.scene import NUM_ARMS, Scene, SceneConfig
+from scenes.config import SceneConfig
+from scenes.layout import NUM_ARMS
+from scenes.scene import Scene
 
-from .config import SimConfig  # noqa: F401 (re-exported; defined with the other configs)
+from .config import SimConfig
 
 
 def table_layout(config: SceneConfig) -> TableLayout:

@@ -25,10 +25,10 @@ from dataclasses import dataclass, field
 
 import torch
 
+from scenes import spaces
 from scenes.config import SceneConfig
 from scenes.layout import END_REASONS
 
-from . import spaces
 from .config import ActionConfig, CurriculumConfig, TaskConfig
 from .contract import Observation
 from .reward import compute_reward, goal_resting_height, sample_goals
@@ -219,7 +219,7 @@ class ToyEnv:
         self.episode_length.copy_(self.episode_step)
         self.success_steps = torch.where(success, self.success_steps + 1, torch.zeros_like(self.success_steps))
         # Still one step later than the env (kernels.task: the steps_after_success-th step in a row): the toy
-        # learning test (tests/test_train_toy.py) fell from 0.96 to 0.24 with the env's rule; owed (issue 29).
+        # learning test (tests/test_train_toy.py) fell from 0.96 to 0.24 with the env's rule; aligning them is owed.
         term = success & (self.success_steps > task.steps_after_success)
         counted = self.max_objects if task.time_limit_per_slot else self.num_objects  # slots or blocks
         limit = self.episode_step >= task.steps_per_object * counted

@@ -81,17 +81,6 @@ class UsdRecorder:
         return write_stage(self.model, self.body_ids, np.stack(self.frames), path, self.fps)
 
 
-def export_rollout(
-    model: newton.Model, frames_of_body_q: np.ndarray, path: str | Path, worlds: list[int] | None = None, fps: float = 10.0
-) -> int:
-    """Write ``frames_of_body_q`` ((F, body_count, 7) poses of all bodies) for ``worlds``; returns the prim count."""
-    frames = np.asarray(frames_of_body_q)
-    if frames.ndim != 3 or frames.shape[1:] != (model.body_count, 7):
-        raise ValueError(f"frames_of_body_q must be (F, {model.body_count}, 7), got {frames.shape}")
-    body_ids = select_bodies(model, worlds)
-    return write_stage(model, body_ids, frames[:, body_ids], path, fps)
-
-
 def _unique_name(name: str, taken: set[str]) -> str:
     from pxr import Tf
 

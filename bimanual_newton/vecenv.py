@@ -35,7 +35,8 @@ import warp as wp
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from .env import BimanualEnv, Observation
+from .contract import Observation
+from .env import BimanualEnv
 
 OBS_GROUPS = ("policy", "critic")
 """Observation groups of every returned TensorDict (both: the flat policy observation)."""

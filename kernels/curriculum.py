@@ -3,7 +3,7 @@
 ``stats[n, h, 0]`` sums the successes and ``stats[n, h, 1]`` counts the finished episodes
 with ``n`` objects and ``h`` handovers since the last curriculum change. Every reset step
 adds the finished episodes (:func:`accumulate_episode_stats`), then one thread applies at
-most one rule (:func:`advance_curriculum`, TASK.md "Curricula") and, when it changed a
+most one rule (:func:`advance_curriculum`; the rules: :func:`advance_curriculum_kernel`) and, when it changed a
 value, starts a new statistics window. Nothing leaves the device, so both run inside the
 env's CUDA graph.
 

@@ -35,10 +35,6 @@ FALLBACK_OBJECT = wp.constant(1)
 FALLBACK_START = wp.constant(2)
 """Slots of ``EpisodeSampling.placement_fallbacks`` (FALLBACK_START: an arm's start pose kept although
 its hand or held block does not clear the blocks, the table or the other hand)."""
-SPLIT_REFERENCE = wp.constant(0)
-"""``EpisodeSampling.table_split``: the reference's split (tables and positions accepted together)."""
-SPLIT_COIN = wp.constant(1)
-"""``EpisodeSampling.table_split``: each block's start table a fair coin (ours before)."""
 STREAM_GOAL_ORDER = wp.constant(1)
 STREAM_FLIP_ORDER = wp.constant(2)
 """Tags of :func:`kernels.placement.child_stream` for the two random orders of :func:`draw_tables`."""
@@ -53,8 +49,6 @@ class EpisodeSampling:
     gap_final: float  # the jitter never takes a gap past this (a larger curriculum gap stays as it is) [m]
     base_position_noise: float  # base offset (forward, left) uniform in +-this [m]
     base_yaw_noise: float  # [rad]
-    object_yaw_flip: int  # 1: block yaw 0 or pi; 0: uniform in +-object_yaw_noise
-    object_yaw_noise: float  # [rad]
     air_goal_prob: float
     air_goal_max_objects: int  # no air goal with more blocks than this
     start_in_hand_prob: float
@@ -66,7 +60,6 @@ class EpisodeSampling:
     placement_tries: int  # candidates per point before a table restarts
     placement_restarts: int  # redraws of a table's points before the other table is tried
     placement_fallbacks: wp.array[wp.int32]  # (3,) FALLBACK_* counts of points and poses kept unspaced (atomic, cumulative)
-    table_split: int  # SPLIT_REFERENCE or SPLIT_COIN
     goal_spaced: wp.array2d[wp.float32]  # (X, K + 1) P(m uniform goals of one table mutually spaced), X x extents
     goal_spaced_extent: wp.vec2  # x extents of goal_spaced's first and last row [m]
     object_spaced: wp.array2d[wp.float32]  # (X', K + 1) the same for the start blocks
@@ -141,51 +134,43 @@ def draw_in_hand_starts(state: wp.uint32, p: EpisodeSampling, n: int):
 @wp.func
 def draw_tables(state: wp.uint32, p: EpisodeSampling, n: int, opposite_prob: float, goal_x_extent: float,
                 object_x_extent: float):
-    """(start table of each block, goal table of each block, state), by ``table_split``: the reference's
-    split (goal tables by :func:`draw_goal_split`, start tables by :func:`draw_start_flips`) or fair coins
-    for the start tables with the goal on the other table at the opposite-goal probability."""
+    """(start table of each block, goal table of each block, state) by the reference's split: goal
+    tables by :func:`draw_goal_split`, start tables by :func:`draw_start_flips`."""
     s = state
     st = ivec16()
     gt = ivec16()
-    if p.table_split == SPLIT_REFERENCE:
-        pg = fvec17()
-        po = fvec17()
-        for m in range(n + 1):
-            pg[m] = spaced_probability(p.goal_spaced, p.goal_spaced_extent, goal_x_extent, m)
-            po[m] = spaced_probability(p.object_spaced, p.object_spaced_extent, object_x_extent, m)
-        on_0 = draw_goal_split(wp.randf(s), n, pg)
-        # Each order on a stream of its own: one started at the parent's state would repeat the draws
-        # after it (the flips, the holding arm) and tie which blocks go where to them.
-        order = random_order(child_stream(wp.randi(s), STREAM_GOAL_ORDER), n)
-        for i in range(n):
-            gt[order[i]] = wp.where(i < on_0, 0, 1)
-        flips = draw_start_flips(wp.randf(s), on_0, n - on_0, opposite_prob, po)
-        order = random_order(child_stream(wp.randi(s), STREAM_FLIP_ORDER), n)
-        for i in range(n):
-            k = order[i]
-            g = gt[k]
-            st[k] = g
-            if flips[g] > 0:
-                st[k] = 1 - g
-                flips[g] = flips[g] - 1
-    else:
-        for k in range(n):
-            st[k] = wp.randi(s, 0, 2)
-            gt[k] = wp.where(wp.randf(s) < opposite_prob, 1 - st[k], st[k])
+    pg = fvec17()
+    po = fvec17()
+    for m in range(n + 1):
+        pg[m] = spaced_probability(p.goal_spaced, p.goal_spaced_extent, goal_x_extent, m)
+        po[m] = spaced_probability(p.object_spaced, p.object_spaced_extent, object_x_extent, m)
+    on_0 = draw_goal_split(wp.randf(s), n, pg)
+    # Each order on a stream of its own: one started at the parent's state would repeat the draws
+    # after it (the flips, the holding arm) and tie which blocks go where to them.
+    order = random_order(child_stream(wp.randi(s), STREAM_GOAL_ORDER), n)
+    for i in range(n):
+        gt[order[i]] = wp.where(i < on_0, 0, 1)
+    flips = draw_start_flips(wp.randf(s), on_0, n - on_0, opposite_prob, po)
+    order = random_order(child_stream(wp.randi(s), STREAM_FLIP_ORDER), n)
+    for i in range(n):
+        k = order[i]
+        g = gt[k]
+        st[k] = g
+        if flips[g] > 0:
+            st[k] = 1 - g
+            flips[g] = flips[g] - 1
     return st, gt, s
 
 
 @wp.func
 def draw_held_blocks(state: wp.uint32, p: EpisodeSampling, st: ivec16, in_hand: bool, second_in_hand: bool):
     """(block held by each arm (-1: none), the arm holding block 0, start tables, grasp offsets of blocks
-    0 and 1 along the TCP x [m], state). In-hand starts: block 0 into a random arm's hand (with the coin
-    rule: its start table's arm), block 1 into the other hand; a held block's start table is its arm's."""
+    0 and 1 along the TCP x [m], state). In-hand starts: block 0 into a random arm's hand, block 1
+    into the other hand; a held block's start table is its arm's."""
     s = state
     tables = st
     hand_object = wp.vec2i(-1, -1)
     hand_arm = wp.randi(s, 0, 2)
-    if p.table_split == SPLIT_COIN:
-        hand_arm = tables[0]
     if in_hand:
         hand_object[hand_arm] = 0
         tables[0] = hand_arm
@@ -266,15 +251,12 @@ def draw_air_goals(state: wp.uint32, p: EpisodeSampling, n: int, goal_table: ive
 
 
 @wp.func
-def draw_block_yaws(state: wp.uint32, p: EpisodeSampling, n: int):
-    """(yaw of each block on a table [rad], state): 0 or pi (``object_yaw_flip``), else uniform in +-noise."""
+def draw_block_yaws(state: wp.uint32, n: int):
+    """(yaw of each block on a table [rad], state): 0 or pi with equal chance (the reference's)."""
     s = state
     yaw = fvec16()
     for k in range(n):
-        yaw_draw = wp.randf(s)
-        yaw[k] = wp.where(yaw_draw < 0.5, 0.0, wp.PI)
-        if p.object_yaw_flip == 0:
-            yaw[k] = symmetric(yaw_draw, p.object_yaw_noise)
+        yaw[k] = wp.where(wp.randf(s) < 0.5, 0.0, wp.PI)
     return yaw, s
 
 
@@ -452,7 +434,7 @@ def sample_episodes_kernel(
     ox, oy, ot, start_table = place_blocks(object_stream, p, n, st, hand_object, object_xy)
     gx, gy, goal_table, handovers, goals_on = place_goals(goal_stream, p, n, gt, start_table, goal_xy)
     air_height, state = draw_air_goals(state, p, n, goal_table, handovers, goals_on)
-    yaw, state = draw_block_yaws(state, p, n)
+    yaw, state = draw_block_yaws(state, n)
     ox = onto_tables(ox, ot, n, gap, object_cut[0], p.layout)
     rest_z = p.layout.table_top + p.rest_height
     start_pose, block0_pos, block0_rot, block1_pos, block1_rot, state = draw_start_poses(

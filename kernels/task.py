@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from scenes.layout import END_REASONS, NUM_ARMS  # noqa: F401 (END_REASONS re-exported: the codes' names)
+from scenes.layout import END_REASONS, NUM_ARMS  # noqa: F401 (END_REASONS: still read from here by a few modules, to go)
 
 
 END_NONE = wp.constant(0)
@@ -18,7 +18,7 @@ END_NONFINITE = wp.constant(6)
 
 @wp.struct
 class TaskRule:
-    """When an episode succeeds or ends; built once from ``TaskConfig`` (``bimanual_newton.reward.task_rule``)."""
+    """When an episode succeeds or ends; built once from ``TaskConfig`` by :func:`task_rule` (in the env)."""
 
     success_distance: float  # a block within this of its goal is there [m]
     steps_per_object: int  # time limit = this x blocks in play (or x slots) [control steps]

@@ -43,7 +43,7 @@ class PandaConfig:
     pad_torsional_friction: float = 0.02
     """Torsional friction of the finger pads [m]; stops a grasped block from spinning."""
     arm_drive: str = "step"
-    """How the arm joints follow the IK (issue 10 item 5; ``python -m benchmarks.step_response``).
+    """How the arm joints follow the IK (``python -m benchmarks.step_response`` compares the two).
     "step": one joint target per control step, the IK's step capped at the datasheet joint speeds.
     "ramp" (opt-in): the IK solves the whole TCP step and the joints run to it along a speed- and
     acceleration-limited profile with a velocity target (``kernels.drive``): slower from rest, closer

@@ -25,7 +25,7 @@ import warp as wp
 
 import newton
 
-from .config import ARM_GAINS, PandaConfig  # noqa: F401 (re-exported; defined in the light module)
+from .config import ARM_GAINS, PandaConfig
 
 # Modified DH rows (a_{i-1} [m], d_i [m], alpha_{i-1} [rad]) for joints 1..7, then the flange.
 PANDA_DH = (

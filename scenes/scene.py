@@ -21,7 +21,7 @@ import warp as wp
 import newton
 
 from .layout import NUM_ARMS, resting_height
-from .config import TABLE_GAP, PandaConfig, SceneConfig  # noqa: F401 (re-exported; defined in the light module)
+from .config import TABLE_GAP, SceneConfig
 from .panda import PandaIndices, add_panda
 
 READY_Q = (0.0, -0.1289, 0.0, -2.5263, 0.0, 2.3974, -math.pi / 4, 0.04)

@@ -26,7 +26,7 @@ from __future__ import annotations
 from .layout import NUM_ARMS
 
 __all__ = [
-    "NUM_ARMS", "ARM_STATE_DIM", "ROBOT_DIM", "OBJECT_DIM", "GOAL_DIM", "TOKEN_DIM", "ARM_ACTION_DIM", "ACTION_DIM",
+    "ARM_STATE_DIM", "ROBOT_DIM", "OBJECT_DIM", "GOAL_DIM", "TOKEN_DIM", "ARM_ACTION_DIM", "ACTION_DIM",
     "TCP_POS", "TCP_VEL", "FINGER_WIDTH", "OBJ_POS", "OBJ_QUAT", "TOKEN_ROBOT", "TOKEN_OBJECT", "TOKEN_GOAL",
     "ACT_DELTA", "ACT_FINGER", "policy_dim", "policy_goals_start",
 ]

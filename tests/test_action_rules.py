@@ -18,10 +18,8 @@ import torch
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
 
-from kernels.task import END_REASONS
-from scenes.layout import FINGER_Q
-from scenes.panda import PandaConfig
-from scenes.scene import SceneConfig
+from scenes.config import PandaConfig, SceneConfig
+from scenes.layout import END_REASONS, FINGER_Q
 
 from .env_access import read
 

@@ -1,4 +1,4 @@
-"""Tests for bugs an audit found no test catching (issue 30 item 4): the guard must judge the updated
+"""Tests for bugs an audit found no test catching: the guard must judge the updated
 tensors, not only the losses; a resume's --seed seeds the env too; a stratum's mean length counts
 successful episodes only."""
 

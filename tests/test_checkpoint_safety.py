@@ -1,4 +1,4 @@
-"""A shared checkpoint cannot run code (issue 30 item 1): every reader loads with
+"""A shared checkpoint cannot run code: every reader loads with
 ``weights_only=True``. The malicious file's pickle would create a marker file on an unsafe load;
 each CLI refuses it with one line and exit status 2, each library call with an error naming the
 file, and the marker never appears."""

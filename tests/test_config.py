@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig
-from bimanual_newton.sim import SimConfig
+from bimanual_newton.config import SimConfig
 from scenes.config import TABLE_GAP
 
 
@@ -68,3 +68,16 @@ def test_fixed_curriculum_holds_its_values_within_the_default_ranges():
     assert (wide.gap_final, wide.opposite_final, wide.objects_final, wide.gap_jitter) == (0.5, 0.8, 1.0, 0.0)
     assert CurriculumConfig().gap_initial == TABLE_GAP == 0.10  # the one default gap
     assert CurriculumConfig.fixed(gap=0.1, objects=2, opposite=0.2) != CurriculumConfig()
+
+
+def test_saved_configs_drop_the_removed_sampling_options():
+    """A checkpoint saved with the split and yaw options that remain (any yaw range: it only served the
+    removed one) reads as today's task; one that used a removed option is refused, naming it."""
+    from train.checkpoint import CheckpointError, upgrade_configs
+
+    task = {"table_split": "reference", "object_yaw": "flip", "object_yaw_noise": 0.5, "idle_steps": 7}
+    configs = upgrade_configs({"env": {"task": dict(task)}})
+    assert TaskConfig(**configs["env"]["task"]) == TaskConfig(idle_steps=7)
+    for name, value in (("table_split", "coin"), ("object_yaw", "noise")):
+        with pytest.raises(CheckpointError, match=f"env.task.{name} is '{value}', an option removed"):
+            upgrade_configs({"env": {"task": {**task, name: value}}})

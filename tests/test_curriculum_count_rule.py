@@ -1,4 +1,4 @@
-"""The object-count curriculum on the env's own episode distribution (issue 29 item 1).
+"""The object-count curriculum on the env's own episode distribution.
 
 Episodes come from the reset kernel (``kernels.reset``, 256 worlds per reset, default task, opposite-goal
 probability 0.8, gap 0.30) at the count the curriculum holds; their (blocks, handovers) go through the

@@ -1,4 +1,4 @@
-"""Deployment (issue 23 item 1): ``tools.export_policy`` files against the checkpoint's torch actor,
+"""Deployment: ``tools.export_policy`` files against the checkpoint's torch actor,
 ``bimanual_newton.deploy.PolicyRunner``'s tokens and TCP targets against the env's own, and its
 input checks naming the array and the bad value.
 
@@ -18,8 +18,9 @@ import pytest
 import torch
 import warp as wp
 
-from bimanual_newton import EnvConfig, make_env, spaces
+from bimanual_newton import EnvConfig, make_env
 from bimanual_newton.deploy import INPUT_NAMES, PolicyRunner, build_tokens, load_exported
+from scenes import spaces
 from scenes.layout import FINGER_Q
 from tools import export_policy
 from train.cli import build_configs, build_runner, parse_args

@@ -1,4 +1,4 @@
-"""Gradients of our kernels on ``wp.Tape`` against central finite differences (issue 12).
+"""Gradients of our kernels on ``wp.Tape`` against central finite differences.
 
 Every kernel on the differentiable path (actions -> TCP targets -> IK joint targets, joint state ->
 TCP poses -> observations, the smooth task loss) runs on random inputs of a few worlds, its outputs
@@ -32,8 +32,9 @@ from kernels.actions import action_inputs, apply_actions
 from kernels.ik import ik_solver, tcp_ik_targets, tcp_poses
 from kernels.loss import accumulate_task_loss
 from kernels.observations import compute_observations, observation_layout, observations, update_tcp_motion
+from scenes.config import SceneConfig
 from scenes.panda import FLANGE_D, HAND_YAW, JOINT_LOWER, JOINT_UPPER, PANDA_DH, TCP_OFFSET
-from scenes.scene import READY_Q, SceneConfig, arm_base_xform
+from scenes.scene import READY_Q, arm_base_xform
 
 DEV = "cpu"
 N, K = 3, 3

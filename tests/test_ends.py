@@ -16,9 +16,10 @@ import pytest
 import torch
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
-from bimanual_newton.spaces import ACTION_DIM
 from bimanual_newton.vecenv import RslRlVecEnv
-from kernels.task import END_FELL, END_IDLE, END_NONE, END_NONFINITE, END_REASONS, END_SUCCESS, END_TIME_LIMIT
+from kernels.task import END_FELL, END_IDLE, END_NONE, END_NONFINITE, END_SUCCESS, END_TIME_LIMIT
+from scenes.layout import END_REASONS
+from scenes.spaces import ACTION_DIM
 
 from .env_access import read, write
 

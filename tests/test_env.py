@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
-from bimanual_newton.spaces import ACTION_DIM
 from kernels.task import END_NONE, END_NONFINITE, END_TIME_LIMIT
+from scenes.spaces import ACTION_DIM
 
 LONG_EPISODES = TaskConfig(steps_per_object=1000, idle_steps=1000, start_pose="ready", start_in_hand_prob=0.0)
 

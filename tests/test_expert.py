@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from bimanual_newton import make_env
-from bimanual_newton.env import Observation
-from bimanual_newton.expert import Phase, ScriptedExpert, long_axis
-from scenes.panda import PandaConfig
-from scenes.scene import SceneConfig
+from bimanual_newton.contract import Observation
+from bimanual_newton.expert import Phase, long_axis
+from bimanual_newton.expert.scripted import ScriptedExpert
+from scenes.config import PandaConfig, SceneConfig
 from tools.demo import run_episodes, task_config
 
 NUM_WORLDS = 2

@@ -21,7 +21,8 @@ from bimanual_newton.sim import table_layout
 from kernels.actions import action_inputs, apply_actions, workspace_point
 from kernels.layout import (TableLayout, apply_world_layout, cut_region_centre_x, region_centre_x, region_cut, table_centre_x,
                             world_indices)
-from scenes.scene import SceneConfig, build_scene
+from scenes.config import SceneConfig
+from scenes.scene import build_scene
 
 REF_BASE = ((-0.35, -0.5), (0.35, 0.5))
 """Reference code: arm 0's base at (-0.35, -0.5) facing +y, arm 1's at (+0.35, +0.5) facing -y."""

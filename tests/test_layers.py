@@ -141,6 +141,128 @@ def test_launch_check_sees_a_raw_launch(tmp_path, monkeypatch):
     assert raw_launches() == ["bimanual_newton.raw:4 calls wp.launch"]
 
 
+HOME_PACKAGES = ("scenes", "kernels", "bimanual_newton", "train", "tools", "benchmarks", "tests")
+"""Packages whose imports must name the defining module (the layered ones, the benchmarks and the tests)."""
+PENDING_REEXPORT_USERS = {
+    ("bimanual_newton/cli.py", "scenes.panda", "PandaConfig"), ("bimanual_newton/cli.py", "scenes.scene", "SceneConfig"),
+    ("bimanual_newton/cli.py", "bimanual_newton.sim", "SimConfig"), ("train/cli.py", "train.symmetry", "SYMMETRY_MODES"),
+    ("train/evaluate.py", "scenes.scene", "SceneConfig"), ("train/evaluation/strata.py", "kernels.task", "END_REASONS"),
+    ("train/ppo.py", "bimanual_newton.env", "Observation"), ("train/ppo.py", "bimanual_newton.spaces", "ACTION_DIM"),
+    ("train/ppo.py", "bimanual_newton.spaces", "policy_dim"), ("train/cli.py", "bimanual_newton.spaces", "TOKEN_DIM"),
+    ("train/cli.py", "bimanual_newton.spaces", "ACTION_DIM"),
+    ("tools/bench_sim.py", "bimanual_newton.sim", "SimConfig"), ("tools/bench_sim.py", "scenes.scene", "SceneConfig"),
+    ("tools/bench_env.py", "scenes.scene", "SceneConfig"), ("tools/demo.py", "bimanual_newton.sim", "SimConfig"),
+    ("tools/demo.py", "kernels.task", "END_REASONS"), ("tools/demo.py", "scenes.scene", "SceneConfig"),
+    ("tools/export_policy.py", "bimanual_newton.sim", "SimConfig"), ("tools/export_policy.py", "scenes.scene", "SceneConfig"),
+    ("tools/export_usd.py", "bimanual_newton.sim", "SimConfig"), ("tools/export_usd.py", "scenes.scene", "SceneConfig"),
+    ("tests/test_option_values.py", "kernels.task", "END_REASONS"), ("tests/test_option_values.py", "scenes.scene", "SceneConfig"),
+    ("tests/test_train_ppo.py", "bimanual_newton.buffers", "Observation"),
+    ("tests/test_train_ppo.py", "bimanual_newton.spaces", "ACTION_DIM"),
+    ("tests/test_train_reliability.py", "kernels.task", "END_REASONS"), ("tests/test_train_toy.py", "kernels.task", "END_REASONS"),
+    ("tests/test_train_toy.py", "scenes.scene", "SceneConfig"),
+    *{("tests/test_train_toy.py", "bimanual_newton.spaces", n) for n in ("TOKEN_DIM", "policy_dim", "TCP_POS", "FINGER_WIDTH",
+                                                                         "ACTION_DIM")},
+}
+"""(file, module, name) still imported through a re-export, in files being rewritten elsewhere: to go."""
+
+
+def _module_file(module: str) -> Path | None:
+    path = ROOT / Path(*module.split("."))
+    return next((p for p in (path / "__init__.py", path.with_suffix(".py")) if p.exists()), None)
+
+
+def _absolute(module: str, path: Path, node: ast.ImportFrom) -> str:
+    if not node.level:
+        return node.module
+    parts = module.split(".")[: len(module.split(".")) - node.level + (path.name == "__init__.py")]
+    return ".".join(parts + ([node.module] if node.module else []))
+
+
+def _bindings(module: str) -> tuple[set[str], set[str]]:
+    """(names a module defines at its top level, names it imports from the project or by ``*``)."""
+    path = _module_file(module)
+    defined, imported = set(), set()
+    statements = list(ast.parse(path.read_text(), str(path)).body)
+    while statements:
+        node = statements.pop()
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            defined.add(node.name)
+        elif isinstance(node, ast.ImportFrom):
+            if _absolute(module, path, node).split(".")[0] in HOME_PACKAGES:
+                imported.update(alias.asname or alias.name for alias in node.names)
+        elif isinstance(node, (ast.If, ast.Try, ast.With, ast.For)):  # blocks at the top level
+            statements += [s for block in ("body", "orelse", "finalbody") for s in getattr(node, block, [])]
+            statements += [s for handler in getattr(node, "handlers", []) for s in handler.body]
+        else:
+            defined.update(n.id for n in ast.walk(node) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store))
+    return defined, imported - defined
+
+
+def _through_reexport(module: str, name: str) -> bool:
+    """``module.name`` is a name ``module`` only imports (a package's ``__init__`` may: it is the public face)."""
+    path = _module_file(module)
+    if path is None or path.name == "__init__.py" or name.startswith("__") or _module_file(f"{module}.{name}"):
+        return False
+    defined, imported = _bindings(module)
+    return name not in defined and (name in imported or "*" in imported)
+
+
+def reexport_users() -> set[tuple[str, str, str]]:
+    """(file, module, name) for every ``from module import name``, and every read of ``alias.name`` on an imported
+    project module, that reaches ``name`` through a module that does not define it (patched names excepted)."""
+    found = set()
+    for package in HOME_PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            rel = path.relative_to(ROOT).with_suffix("").parts
+            module = ".".join(rel[:-1] if rel[-1] == "__init__" else rel)
+            tree = ast.parse(path.read_text(), str(path))
+            aliases, patched = {}, set()
+            for node in ast.walk(tree):
+                if isinstance(node, ast.ImportFrom):
+                    source = _absolute(module, path, node)
+                    if source.split(".")[0] not in HOME_PACKAGES:
+                        continue
+                    for alias in node.names:
+                        if _module_file(f"{source}.{alias.name}"):
+                            aliases[alias.asname or alias.name] = f"{source}.{alias.name}"
+                        elif _through_reexport(source, alias.name):
+                            found.add((path.relative_to(ROOT).as_posix(), source, alias.name))
+                elif isinstance(node, ast.Import):
+                    aliases.update({a.asname: a.name for a in node.names if a.asname and a.name.split(".")[0] in HOME_PACKAGES})
+                elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store) and isinstance(node.value, ast.Name):
+                    patched.add((node.value.id, node.attr))
+                elif (isinstance(node, ast.Call) and ast.unparse(node.func).endswith("setattr") and len(node.args) > 1
+                      and isinstance(node.args[0], ast.Name) and isinstance(node.args[1], ast.Constant)):
+                    patched.add((node.args[0].id, node.args[1].value))
+            for node in ast.walk(tree):
+                if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                        and (node.value.id, node.attr) not in patched
+                        and _through_reexport(aliases[node.value.id], node.attr)):
+                    found.add((path.relative_to(ROOT).as_posix(), aliases[node.value.id], node.attr))
+    return found
+
+
+def test_every_name_is_imported_from_its_home():
+    """A name comes from the module that defines it (``SceneConfig`` from ``scenes.config``, not through
+    ``scenes.scene``); only a package's ``__init__`` re-exports. A chain of re-exports is how a light
+    module ends up loading Warp."""
+    assert sorted(reexport_users() - PENDING_REEXPORT_USERS) == []
+
+
+def test_home_check_sees_a_reexport(tmp_path, monkeypatch):
+    """The checker itself: a name imported through a module that imports it, directly or as an attribute,
+    is reported; from its home, from a package's ``__init__``, or patched on the module, it is not."""
+    monkeypatch.setattr(sys.modules[__name__], "HOME_PACKAGES", ("scenes", "train"))
+    _fake_packages(tmp_path, monkeypatch, {
+        "scenes/__init__.py": "from .config import Home\n", "scenes/config.py": "class Home:\n    pass\n",
+        "scenes/scene.py": "from .config import Home\n\nSCENE = Home()\n",
+        "train/a.py": "from scenes.scene import Home, SCENE\nfrom scenes.config import Home\nfrom scenes import Home\n",
+        "train/b.py": "import scenes.scene as s\nfrom scenes import scene\n\ns.Home, scene.SCENE\n",
+        "train/c.py": "from scenes import scene\n\nscene.Home = None\nscene.Home\nmonkeypatch.setattr(scene, 'Home', 1)\n",
+    })
+    assert reexport_users() == {("train/a.py", "scenes.scene", "Home"), ("train/b.py", "scenes.scene", "Home")}
+
+
 _FORK_IMPORTER = """
 import importlib, os, sys, traceback
 import numpy, torch, warp, newton, mujoco, mujoco_warp, rsl_rl, tensordict  # third-party, loaded once
@@ -186,6 +308,40 @@ def test_layout_modules_stay_light(module):
     assert r.stdout.strip() == "[]", f"{module} pulled in {r.stdout.strip()}"
 
 
+SIMULATOR = ("warp", "newton", "mujoco", "mujoco_warp")
+
+
+def test_the_toy_learner_loads_no_simulator():
+    """The learner's modules (update, networks, replay, relabelling, mirror map) import without Warp
+    or Newton, so ``python -m train.sac --env toy`` runs on torch alone."""
+    code = ("import sys, train.replay, train.relabel, bimanual_newton.mirror, train.sac, train.networks; "
+            f"print([m for m in {SIMULATOR!r} if m in sys.modules])")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", f"the learner pulled in {r.stdout.strip()}"
+
+
+_TOY_RUN = """
+import runpy, sys
+sys.argv = ["train.sac", "--env", "toy", "--device", "cpu", "--num-envs", "2", "--max-iterations", "1", "--log-dir", sys.argv[1]]
+try:
+    runpy.run_module("train.sac", run_name="__main__", alter_sys=True)
+finally:
+    print("loaded:", [m for m in {simulator!r} if m in sys.modules])
+"""
+
+
+@pytest.mark.xfail(strict=True, reason="train.cli.main calls bimanual_newton.cli.configure_warp, which imports warp, "
+                                       "for the toy too")
+def test_a_toy_training_run_loads_no_simulator(tmp_path):
+    """``python -m train.sac --env toy`` trains an iteration and saves its checkpoint on torch alone."""
+    r = subprocess.run([sys.executable, "-c", _TOY_RUN.format(simulator=SIMULATOR), str(tmp_path / "run")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "run" / "checkpoint.pt").exists()
+    assert r.stdout.strip().splitlines()[-1] == "loaded: []", r.stdout[-500:]
+
+
 @pytest.mark.parametrize("module", ["bimanual_newton.toy", "bimanual_newton.contract", "bimanual_newton.reward",
                                     "bimanual_newton.config", "scenes.config"])
 def test_torch_modules_load_no_simulator(module):
@@ -203,7 +359,6 @@ def test_end_reasons_have_one_meaning():
     from kernels import task
     from scenes.layout import END_REASONS
 
-    assert task.END_REASONS is END_REASONS
     codes = {"running": task.END_NONE, "success": task.END_SUCCESS, "time limit": task.END_TIME_LIMIT,
              "idle": task.END_IDLE, "block fell": task.END_FELL, "pad hit table": task.END_TABLE_HIT,
              "non-finite state": task.END_NONFINITE}

@@ -15,7 +15,7 @@ import warp as wp
 
 from bimanual_newton import ActionConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.arm_ik import ArmIK
-from bimanual_newton.sim import SimConfig
+from bimanual_newton.config import SimConfig
 
 from .env_access import read
 from .helpers import down_targets

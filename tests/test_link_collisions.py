@@ -19,8 +19,9 @@ import newton
 
 from bimanual_newton.arm_ik import ArmIK
 from bimanual_newton.sim import Simulation
-from scenes.panda import JOINT_VELOCITY_LIMIT, LINK_COLLIDERS, PandaConfig
-from scenes.scene import READY_Q, SceneConfig, build_scene
+from scenes.config import PandaConfig, SceneConfig
+from scenes.panda import JOINT_VELOCITY_LIMIT, LINK_COLLIDERS
+from scenes.scene import READY_Q, build_scene
 
 from .helpers import down_targets, tcp_positions
 

@@ -13,11 +13,11 @@ import torch
 import warp as wp
 
 from bimanual_newton import mirror as M
-from bimanual_newton.spaces import (
-    ACTION_DIM, GOAL_DIM, NUM_ARMS, OBJ_POS, OBJ_QUAT, OBJECT_DIM, ROBOT_DIM, TOKEN_DIM, policy_dim,
-)
 from kernels.observations import canonical_quat as canonical_quat_wp
-from scenes.scene import SceneConfig, arm_base_xform
+from scenes.config import SceneConfig
+from scenes.layout import NUM_ARMS
+from scenes.scene import arm_base_xform
+from scenes.spaces import ACTION_DIM, GOAL_DIM, OBJ_POS, OBJ_QUAT, OBJECT_DIM, ROBOT_DIM, TOKEN_DIM, policy_dim
 
 K = 5
 HALF_TURN_Z = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))

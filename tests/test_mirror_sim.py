@@ -27,8 +27,7 @@ import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.mirror import mirror_actions, mirror_observation
-from scenes.panda import PandaConfig
-from scenes.scene import SceneConfig
+from scenes.config import PandaConfig, SceneConfig
 from .mirror_scene import (
     half_turn, half_turn_quat, local_dof_starts, mirror_world, mirror_world_state, read_world_state,
     world_state_difference, write_world_state,

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
-from bimanual_newton.spaces import ACTION_DIM
+from scenes.spaces import ACTION_DIM
 
 from .env_access import read, write
 from .test_panda import _pose_matrix, numpy_tcp

@@ -16,12 +16,13 @@ import warp as wp
 
 import kernels.curriculum as cur
 import kernels.reset as reset
-from kernels.layout import world_indices
 from bimanual_newton import episodes
 from bimanual_newton.config import CurriculumConfig, EnvConfig, TaskConfig
 from bimanual_newton.curriculum import advance_curricula, curriculum_rules, initial_curriculum
+from kernels.layout import world_indices
+from scenes.config import SceneConfig
 from scenes.panda import FLANGE_D, HAND_YAW, PANDA_DH, TCP_OFFSET
-from scenes.scene import READY_Q, SceneConfig, arm_base_xform, build_scene
+from scenes.scene import READY_Q, arm_base_xform, build_scene
 
 from .test_panda import _pose_matrix, numpy_tcp
 
@@ -158,22 +159,19 @@ def spaced(xy, table, n, spacing):
 
 
 @pytest.mark.parametrize("p", [0.2, 0.8])
-def test_opposite_goal_fraction(harness, p):
-    """Opposite goals with probability p (3 blocks: the spacing rule never moves a goal's table) with
-    ``table_split="coin"`` and blocks on the tables. The reference split tilts the handover count
-    towards even splits and a held block's goal is a coin (tests.test_reset_split, tests.test_starts)."""
-    opposite = trials = 0
-    task = replace(TaskConfig(), table_split="coin", start_in_hand_prob=0.0)
-    for _ in range(8):  # 8 resets x 256 worlds x 3 objects = 6144 goals
+def test_handover_goals_rest_and_are_counted(harness, p):
+    """With blocks on the tables, a handover goal (on the other table than its block) rests on the table
+    and the episode's handover count is the number of them. How many there are follows the reference's
+    split (tests.test_reset_split); a held block's goal: tests.test_starts."""
+    task = replace(TaskConfig(), start_in_hand_prob=0.0)
+    for _ in range(2):
         r = harness.reset(curriculum=(0.1, p, 3.0), task=task)
         assert (r["num_objects"] == 3).all()
         active = r["object_active"] == 1
         handover = (r["goal_table"] != r["object_table"]) & active
+        assert handover.any()
         assert np.allclose(r["goals"][handover][:, 2], REST_Z), "handover goals rest on the table"
         assert (r["num_handovers"] == handover.sum(1)).all()
-        opposite += handover.sum()
-        trials += active.sum()
-    assert within_band(opposite, trials, p), (opposite, trials, p)
 
 
 def test_air_goals_per_episode(harness):
@@ -211,7 +209,7 @@ def test_air_goals_per_episode(harness):
     (1.0, "local", 0.5), (2.0, "same table", 0.0), (2.0, "split, local", 0.5), (2.0, "handover", 0.0),
     (3.0, "any", 0.0), (8.0, "any", 0.0)])
 def test_air_goal_rates(harness, count, case, rate):
-    """Episodes with air goals (issue 20 item 4; the reference puts every goal on the ground when any
+    """Episodes with air goals (the reference puts every goal on the ground when any
     table holds 2+ goals or any goal is a handover): 1 block local 50 %; 2 blocks with both goals on
     one table 0 %; 2 blocks, one goal per table, no handover 50 % (both goals lifted); 3+ blocks 0 %."""
     task = replace(TaskConfig(), start_in_hand_prob=0.0)
@@ -266,16 +264,13 @@ def test_spacing_rule_fallback_is_counted(harness):
 
 
 def test_block_yaw_is_zero_or_pi(harness):
-    """Default (object_yaw="flip"): yaw 0 or pi, each about half the time; "noise" keeps the old +-range."""
+    """Yaw 0 or pi (the reference's), each about half the time."""
     task = replace(TaskConfig(), start_in_hand_prob=0.0)
     yaws = np.concatenate([yaw_of(harness.reset(curriculum=(0.1, 0.5, 4.0), task=task)["pose"][:, :4, 3:7]).ravel()
                            for _ in range(2)])
     flipped = np.abs(np.abs(yaws) - math.pi) < 1e-4
     assert (flipped | (np.abs(yaws) < 1e-4)).all(), yaws[~flipped][:8]
     assert within_band(flipped.sum(), yaws.size, 0.5)
-    task = replace(TaskConfig(), object_yaw="noise", object_spacing=(0.24, 0.1), start_in_hand_prob=0.0)
-    yaws = yaw_of(harness.reset(curriculum=(0.1, 0.5, 4.0), task=task)["pose"][:, :4, 3:7])
-    assert (np.abs(yaws) <= task.object_yaw_noise + 1e-5).all() and np.abs(yaws).max() > 0.5 * task.object_yaw_noise
 
 
 def test_object_count_distribution(harness):
@@ -288,18 +283,14 @@ def test_object_count_distribution(harness):
 
 
 def test_draws_are_independent(harness):
-    """Start tables (``table_split="coin"``) are fair coins, independent between objects; arms and blocks
-    get their own draws. The reference split is checked in tests.test_reset_split."""
-    tables, offsets, yaws = [], [], []
+    """The arms' base offsets and the blocks' yaws get their own draws, independent of each other.
+    Which tables the blocks start on: tests.test_reset_split."""
+    offsets, yaws = [], []
     for _ in range(4):
-        # 4 blocks: the spacing rule never moves a block's table
-        r = harness.reset(curriculum=(0.1, 0.5, 4.0), task=replace(TaskConfig(), table_split="coin"))
-        tables.append(r["object_table"][:, :4])
+        r = harness.reset(curriculum=(0.1, 0.5, 4.0))
         offsets.append(r["base_offset"].reshape(N, 6))
         yaws.append(yaw_of(r["pose"][..., 3:7]))
-    t, off, yaw = np.concatenate(tables), np.concatenate(offsets), np.concatenate(yaws)
-    assert within_band((t == 0).sum(), t.size, 0.5)
-    assert within_band((t[:, 1:] == t[:, :-1]).sum(), t[:, 1:].size, 0.5)
+    off, yaw = np.concatenate(offsets), np.concatenate(yaws)
     corr = np.corrcoef(off.T)[~np.eye(6, dtype=bool)]
     assert np.abs(corr).max() < 4.0 / math.sqrt(len(off)), corr
     assert np.abs(np.corrcoef(yaw[:, 0], yaw[:, 1])[0, 1]) < 4.0 / math.sqrt(len(yaw))

@@ -1,4 +1,4 @@
-"""How blocks and goals split between the tables (kernels.reset, ``TaskConfig.table_split``), against an
+"""How blocks and goals split between the tables (kernels.reset), against an
 independent numpy copy of the reference code's sampling *rule* (not its code).
 
 The rule (reference envs/franka_cube.py, step()): every goal's table is a fair coin and its position
@@ -72,11 +72,11 @@ def reference_rule(n: int, opposite: float, extent, spacing, episodes_wanted: in
     return goal_tables, start
 
 
-def ours(harness, n: int, opposite: float, gap: float, rounds: int, task=TASK):
+def ours(harness, n: int, opposite: float, gap: float, rounds: int):
     cur = CurriculumConfig(gap_initial=gap, gap_final=gap, **FIXED_GAP)
     goal, start = [], []
     for seed in range(rounds):
-        r = harness.reset(curriculum=(gap, opposite, float(n)), task=task, seed=seed, curriculum_config=cur)
+        r = harness.reset(curriculum=(gap, opposite, float(n)), task=TASK, seed=seed, curriculum_config=cur)
         assert (r["num_objects"] == n).all()
         goal.append(r["goal_table"][:, :n])
         start.append(r["object_table"][:, :n])
@@ -100,7 +100,7 @@ def assert_same_distribution(a: np.ndarray, b: np.ndarray, what: str, sigmas: fl
 
 @pytest.mark.parametrize("n, opposite, gap, rounds", [(2, 0.2, 0.10, 16), (4, 0.5, 0.30, 16), (8, 0.8, 0.10, 16)])
 def test_split_matches_the_reference_rule(harness, n, opposite, gap, rounds):
-    """n = 2: same table 38 %; n = 8: 4-4 ~53 %, 2-6 or worse ~3 % (the coin: 50 %, 27 %, 29 %)."""
+    """n = 2: same table 38 %; n = 8: 4-4 ~53 %, 2-6 or worse ~3 % (a fair coin per block: 50 %, 27 %, 29 %)."""
     task = TASK
     extent = (SCENE.region_cut(gap, task.goal_region[0], task.table_edge_margin)[1], task.goal_region[1])
     goal, start = ours(harness, n, opposite, gap, rounds)
@@ -110,16 +110,6 @@ def test_split_matches_the_reference_rule(harness, n, opposite, gap, rounds):
         assert_same_distribution(mine[key], ref[key], f"n={n} {key}")
     # Blocks within an episode are exchangeable: each slot's table is a fair coin.
     assert np.abs((start == 0).mean(0) - 0.5).max() < 4 * np.sqrt(0.25 / len(start))
-
-
-def test_coin_option_keeps_the_old_rule(harness):
-    """table_split="coin": start tables fair coins, the goal on the other table at the opposite rate."""
-    task = replace(TASK, table_split="coin")
-    goal, start = ours(harness, 4, 0.2, 0.10, 8, task=task)
-    s = (start == 0).sum(1)
-    binomial = np.array([1, 4, 6, 4, 1]) / 16
-    assert np.abs(np.bincount(s, minlength=5) / len(s) - binomial).max() < 4 * np.sqrt(0.25 / len(s))
-    assert abs((goal != start).mean() - 0.2) < 4 * np.sqrt(0.16 / goal.size)
 
 
 def test_spaced_probabilities_match_plain_monte_carlo():

@@ -1,4 +1,4 @@
-"""Independent RNG streams in the episode draw (issue 29 item 2).
+"""Independent RNG streams in the episode draw.
 
 A sub-draw of the reset kernel (the two random orders of ``kernels.reset.draw_tables``) runs on a child
 stream. Started at the parent's state (``wp.uint32(wp.randi(s))``: ``randi`` returns the new state), the

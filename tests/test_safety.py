@@ -1,4 +1,4 @@
-"""Safety-constrained fine-tuning (issue 23 item 3): the finger force cost and the safe TCP box.
+"""Safety-constrained fine-tuning: the finger force cost and the safe TCP box.
 
 The cost kernel is checked against NumPy arithmetic on forces written by hand, and on the real
 simulator against the forces Newton's contact sensor measured: twin CPU envs, one with the
@@ -18,8 +18,8 @@ import warp as wp
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.config import SafetyConfig
 from bimanual_newton.safety import force_rule
-from bimanual_newton.spaces import ACTION_DIM
 from kernels.safety import penalise_finger_forces
+from scenes.spaces import ACTION_DIM
 
 N = 2
 GRAVITY = 9.81
@@ -132,7 +132,7 @@ def test_relabelled_and_n_step_rewards_keep_the_stored_cost():
     """One world, one block, a 3-step episode with costs 0.3, 0, 0.2 stored; every goal relabelled
     (mode future) onto the block's final position, which it reaches after step 1 (rewards by hand)."""
     from bimanual_newton.reward import goal_resting_height
-    from scenes.scene import SceneConfig
+    from scenes.config import SceneConfig
     from train.relabel import RelabelConfig, n_step, relabel
     from train.replay import ReplayBuffer, ReplayConfig
 

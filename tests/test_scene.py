@@ -6,7 +6,8 @@ import mujoco_warp
 import numpy as np
 import pytest
 
-from bimanual_newton.sim import SimConfig, Simulation
+from bimanual_newton.config import SimConfig
+from bimanual_newton.sim import Simulation
 from scenes.scene import arm_base_xform, build_scene, resting_block_poses, table_xform
 
 

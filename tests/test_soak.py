@@ -12,6 +12,7 @@ import json
 import pytest
 
 from benchmarks import soak
+from bimanual_newton.cli import append_result
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +21,7 @@ def soaked(tmp_path_factory):
     args = soak.parse_args(["--device", "cpu", "--num-envs", "2", "--objects", "2", "--env-steps", "28",
                             "--steps-per-object", "3", "--read-every", "3", "--out", str(out)])
     summary, env = soak.run(args, log=lambda line: None)
-    soak.append_result(args.out, summary)
+    append_result(args.out, summary)
     return summary, env, out
 
 

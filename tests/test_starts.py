@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, episodes, make_env
-from scenes.scene import TABLE_GAP, SceneConfig, arm_base_xform
+from scenes.config import TABLE_GAP, SceneConfig
+from scenes.scene import arm_base_xform
 
 from .test_limits import DATASHEET_LOWER, DATASHEET_UPPER
 from .test_panda import _pose_matrix, numpy_tcp

@@ -1,11 +1,11 @@
-"""TCP step response in free space (issue 10 item 5): full actions along x, y and -z, then none.
+"""TCP step response in free space: full actions along x, y and -z, then none.
 
 Both arm drives keep the joints within the datasheet speeds, cover 5 cm in two full-action steps and
 do not come back from past their stopping point by more than 1 cm. Once moving (the second step; the
 first one is acceleration-limited), the "ramp" drive must reach 65 % of the kinematic ceiling: the
 fastest TCP speed along the axis within the drive's joint speed cap in the ready pose (minimum-norm
 joint rates of a Jacobian from an independent DH computation); the "step" drive reaches 50-60 %.
-Issue 10's 0.15 m per step lies above that ceiling along y and z (benchmarks/notebook/2026-12.md, "Fast arm").
+A target of 0.15 m per step lies above that ceiling along y and z (benchmarks/notebook/2026-12.md, "Fast arm").
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import torch
 
 import scenes.panda as panda
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
-from bimanual_newton.spaces import TCP_POS
-from scenes.panda import PandaConfig
-from scenes.scene import READY_Q, SceneConfig
+from scenes.config import PandaConfig, SceneConfig
+from scenes.scene import READY_Q
+from scenes.spaces import TCP_POS
 
 from .test_panda import _pose_matrix, numpy_tcp
 

@@ -1,4 +1,4 @@
-"""The reference's smoothing inside a control step (``ActionConfig.substep_ik``, issue 20 item 2):
+"""The reference's smoothing inside a control step (``ActionConfig.substep_ik``):
 the substep targets follow the closed form of the 0.4-per-substep filter from the hand to the
 command, the arm tracks a full action faster than with one IK per step, and stays within the
 Panda's datasheet joint speeds over every step. Four CPU worlds from the ready pose."""
@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
-from bimanual_newton.spaces import ACTION_DIM
-from scenes.panda import JOINT_VELOCITY_LIMIT, PandaConfig
-from scenes.scene import SceneConfig
+from scenes.config import PandaConfig, SceneConfig
+from scenes.panda import JOINT_VELOCITY_LIMIT
+from scenes.spaces import ACTION_DIM
 
 N, STEPS = 4, 3
 

@@ -1,5 +1,5 @@
 """The end rules of ``kernels.task.evaluate_task`` on hand-made buffers (no scene, no solver): the
-success end's step and the time limit per block or per slot (issue 29 item 3).
+success end's step and the time limit per block or per slot.
 
 Two worlds, 8 object slots; world 0's two blocks sit on their goals from step 1, world 1's are 30 cm
 from theirs. Nothing moves, but the idle and early-end rules are pushed out of reach, so only success

@@ -6,9 +6,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bimanual_newton import spaces
-from train.networks import NetworkConfig
-from train.symmetry import SYMMETRY_MODES, build_networks
+from scenes import spaces
+from train.networks import SYMMETRY_MODES, NetworkConfig
+from train.symmetry import build_networks
 
 TINY = dict(width=16, heads=2, layers=1, feedforward=32, head_hidden=16)
 ARM0 = slice(0, spaces.ARM_ACTION_DIM)

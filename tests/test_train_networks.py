@@ -7,8 +7,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from bimanual_newton import spaces
 from bimanual_newton.mirror import mirror_actions, mirror_tokens
+from scenes import spaces
 from train.networks import MaskedSelfAttention, NetworkConfig, TokenFeatures, phasic_mask
 from train.symmetry import build_networks
 

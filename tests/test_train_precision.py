@@ -1,4 +1,4 @@
-"""bf16 autocast keeps the values a sparse-reward critic needs in float32 (issue 27 item 2): the Q
+"""bf16 autocast keeps the values a sparse-reward critic needs in float32: the Q
 heads' last layers, the twin minimum, the target, log pi and every loss, while the Transformer's
 matmuls do run in bf16. Checked on the CPU under bf16 autocast (the GPU runs the same code)."""
 
@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from tests.test_train_slots import SMALL, prefix_batch
+from train.networks import SYMMETRY_MODES
 from train.sac import actor_loss, critic_loss, critic_target
-from train.symmetry import SYMMETRY_MODES, build_networks
+from train.symmetry import build_networks
 
 
 @pytest.mark.parametrize("symmetry", SYMMETRY_MODES)

@@ -7,8 +7,8 @@ import torch
 
 from bimanual_newton import TaskConfig
 from bimanual_newton.reward import goal_resting_height
-from kernels.task import END_REASONS
-from scenes.scene import SceneConfig
+from scenes.config import SceneConfig
+from scenes.layout import END_REASONS
 from train.relabel import RelabelConfig, keeps_hindsight_goal, relabel
 from train.replay import Batch, ReplayBuffer, ReplayConfig
 

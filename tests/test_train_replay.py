@@ -7,8 +7,8 @@ import numpy as np
 import torch
 
 from bimanual_newton import TaskConfig
-from kernels.task import END_REASONS
-from scenes.scene import SceneConfig
+from scenes.config import SceneConfig
+from scenes.layout import END_REASONS
 from train.relabel import RelabelConfig, relabel
 from train.replay import ReplayBuffer, ReplayConfig
 

@@ -9,7 +9,7 @@ import warp as wp
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.reward import compute_reward, goal_resting_height, sample_goals
-from scenes.scene import SceneConfig
+from scenes.config import SceneConfig
 
 
 def reference_reward(achieved, desired, mask, d_eps):

@@ -1,4 +1,4 @@
-"""The learner runs only the token slots in use (issue 27): on random prefix masks the networks and a
+"""The learner runs only the token slots in use: on random prefix masks the networks and a
 whole update on the first k slots equal those on all of them (float32 reassociation only: 1e-5 on
 values of order 1), and a k that would drop an active slot is refused. The slot count comes from
 the replay's stored masks and the observation acted on (``slot_extent``: 1 + the last active slot).
@@ -12,12 +12,12 @@ from dataclasses import replace
 import pytest
 import torch
 
-from bimanual_newton import spaces
+from scenes import spaces
 from train.cli import build_configs, build_runner, parse_args
-from train.networks import NetworkConfig
+from train.networks import SYMMETRY_MODES, NetworkConfig
 from train.replay import Batch, slot_extent, trim_slots
 from train.sac import SAC, SACConfig
-from train.symmetry import SYMMETRY_MODES, build_networks
+from train.symmetry import build_networks
 
 SMALL = NetworkConfig(width=32, heads=2, layers=2, feedforward=64, head_hidden=32)
 N, K = 64, 8

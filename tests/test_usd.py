@@ -38,7 +38,7 @@ def test_validator_catches_missing_stage_metadata():
     assert {"MissingUpAxisMetadata", "MissingMetersPerUnitMetadata"} <= names
 
 
-def test_export_rollout_to_usda(cpu_sim_2, tmp_path):
+def test_recorded_rollout_to_usda(cpu_sim_2, tmp_path):
     sim = cpu_sim_2
     model = sim.model
     worlds = [0, 1]

@@ -12,10 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-try:
-    from bimanual_newton.usd import UsdRecorder
-except ImportError:
-    from tools.export_usd import UsdRecorder
+from bimanual_newton.usd import UsdRecorder
 
 pxr = pytest.importorskip("pxr")
 from pxr import Tf, Usd, UsdGeom  # noqa: E402

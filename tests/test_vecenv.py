@@ -18,8 +18,8 @@ from rsl_rl.utils.log_writer import LogWriter
 from tensordict import TensorDict
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
-from bimanual_newton.spaces import ACTION_DIM, policy_dim
 from bimanual_newton.vecenv import OBS_GROUPS, RslRlVecEnv
+from scenes.spaces import ACTION_DIM, policy_dim
 
 NUM_ENVS = 2
 OBJECTS = 2

@@ -1,7 +1,4 @@
-"""``python -m train``: train symmetry-aware SAC (flags, YAML and presets: :mod:`train.cli`, ``--help``).
-
-``python -m train.sac`` (the README's and torchrun's spelling) runs the same :func:`train.cli.main`.
-"""
+"""``python -m train``: an alias of ``python -m train.sac`` (the one spelling the docs use)."""
 
 from .cli import main
 

@@ -71,10 +71,14 @@ def read_checkpoint(path: str, device="cpu") -> dict:
     return state
 
 
+ANY_VALUE = object()
+"""A removed field whose value never changed what the env does (a range of an option also removed)."""
 REMOVED_FIELDS = {("env", "task", "air_goal_rule"): "episode", ("env", "curriculum", "objects_schedule"): "reference",
-                  ("env", "scene", "bases_on_tables"): False, ("env", "scene", "table_gap"): 0.10}
-"""Config fields removed on 2026-12-20 (issue 24) -> the value whose behaviour stayed: a checkpoint
-saved with that value reads as today's configs; one that used the removed option cannot be rebuilt."""
+                  ("env", "scene", "bases_on_tables"): False, ("env", "scene", "table_gap"): 0.10,
+                  ("env", "task", "table_split"): "reference", ("env", "task", "object_yaw"): "flip",
+                  ("env", "task", "object_yaw_noise"): ANY_VALUE}
+"""Config fields that no longer exist -> the value whose behaviour stayed: a checkpoint saved with that
+value reads as today's configs; one that used the removed option cannot be rebuilt."""
 
 
 def upgrade_configs(configs: dict) -> dict:
@@ -89,9 +93,9 @@ def upgrade_configs(configs: dict) -> dict:
         if name not in values:
             continue
         value = values.pop(name)
-        if value != kept:
-            raise CheckpointError(f"the checkpoint's {top}.{section}.{name} is {value!r}, an option removed on "
-                                  f"2026-12-20 (only {kept!r} remains): this code cannot rebuild its env")
+        if kept is not ANY_VALUE and value != kept:
+            raise CheckpointError(f"the checkpoint's {top}.{section}.{name} is {value!r}, an option removed "
+                                  f"(only {kept!r} remains): this code cannot rebuild its env")
     return configs
 
 

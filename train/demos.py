@@ -44,7 +44,7 @@ def expert_for(env) -> Callable:
 
         toy.reset = lambda mask=None: None  # stateless: it reads the observation only
         return toy
-    from bimanual_newton.expert import ScriptedExpert
+    from bimanual_newton.expert.scripted import ScriptedExpert
 
     expert = ScriptedExpert(env)
 

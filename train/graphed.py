@@ -1,4 +1,4 @@
-"""The SAC update replayed from a CUDA graph (``SACConfig.update_mode="cuda_graph"``, issue 21).
+"""The SAC update replayed from a CUDA graph (``SACConfig.update_mode="cuda_graph"``).
 
 An eager update launches some hundreds of small kernels (three Transformer passes forward and
 back, three Adam steps, Polyak) and at batch 4096 the launches, not the arithmetic, bound it.

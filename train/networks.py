@@ -18,8 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from bimanual_newton import spaces
 from bimanual_newton.reward import far_objects
+from scenes import spaces
+from scenes.layout import NUM_ARMS
 
 
 SYMMETRY_MODES = ("none", "actor", "critic", "both")
@@ -28,7 +29,7 @@ ATTENTION_MODES = ("auto", "sdpa", "matmul")
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    """The actor and critic: symmetry mode and sizes (defaults: TASK.md, reference code)."""
+    """The actor and critic: symmetry mode and sizes (defaults: the reference code's unless a field says otherwise)."""
 
     symmetry: str = "both"
     """none, actor (shared actor, Eq. 4), critic (symmetric critic, Eq. 3) or both."""
@@ -103,16 +104,16 @@ class TokenFeatures(nn.Module):
         self.relative = config.relative_features
         s = config.position_scale
         arm = [s] * 3 + [1.0] * 3 + [s]  # TCP position, TCP velocity (m/s), finger width
-        scale = arm * spaces.NUM_ARMS + [s] * 3 + [1.0] * 4 + [s] * 3 + [1.0] * extra
+        scale = arm * NUM_ARMS + [s] * 3 + [1.0] * 4 + [s] * 3 + [1.0] * extra
         self.register_buffer("scale", torch.tensor(scale), persistent=False)
         self.position_scale = s
-        self.out_dim = spaces.TOKEN_DIM + extra + (3 * spaces.NUM_ARMS + 3 if self.relative else 0)
+        self.out_dim = spaces.TOKEN_DIM + extra + (3 * NUM_ARMS + 3 if self.relative else 0)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         x = tokens * self.scale
         if not self.relative:
             return x
-        robot = tokens[..., spaces.TOKEN_ROBOT].unflatten(-1, (spaces.NUM_ARMS, spaces.ARM_STATE_DIM))
+        robot = tokens[..., spaces.TOKEN_ROBOT].unflatten(-1, (NUM_ARMS, spaces.ARM_STATE_DIM))
         hands = robot[..., spaces.TCP_POS]
         obj = tokens[..., spaces.TOKEN_OBJECT][..., spaces.OBJ_POS]
         goal = tokens[..., spaces.TOKEN_GOAL]

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import torch
 
-from bimanual_newton.buffers import Observation
-from bimanual_newton.spaces import TCP_POS
+from bimanual_newton.contract import Observation
 from bimanual_newton.vecenv import RslRlVecEnv
+from scenes.spaces import TCP_POS
 
 
 @dataclass(frozen=True)

@@ -25,10 +25,10 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from bimanual_newton import spaces
 from bimanual_newton.config import TaskConfig
 from bimanual_newton.reward import compute_reward, sample_goals
-from scenes.scene import SceneConfig
+from scenes import spaces
+from scenes.config import SceneConfig
 
 from .replay import Batch, ReplayBuffer
 

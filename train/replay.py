@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import torch
 
-from bimanual_newton import spaces
-from kernels.task import END_REASONS
+from scenes import spaces
+from scenes.layout import END_REASONS
 
 END_NONFINITE = END_REASONS.index("non-finite state")
 

@@ -55,7 +55,7 @@ COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-
 
 @dataclass(frozen=True)
 class SACConfig:
-    """SAC hyperparameters (defaults: TASK.md, reference code)."""
+    """SAC hyperparameters (defaults: the authors' reference code unless a field says otherwise)."""
 
     lr: float = 4.8e-4
     """Adam learning rate of actor, critic and alpha."""
@@ -462,7 +462,7 @@ class SAC:
             self._graphed = GraphedUpdate(self)  # Adam's state tensors are new: capture again
 
 
-if __name__ == "__main__":  # ``python -m train.sac``, the README's spelling of ``python -m train``
-    import runpy
+if __name__ == "__main__":  # ``python -m train.sac``: the command line (flags, YAML, presets) is train.cli's
+    from train.cli import main
 
-    runpy.run_module("train", run_name="__main__")
+    main()

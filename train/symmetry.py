@@ -15,8 +15,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from bimanual_newton import spaces
 from bimanual_newton.mirror import mirror_actions, mirror_tokens
+from scenes import spaces
 
 from .networks import SYMMETRY_MODES, Actor, NetworkConfig, TwinQ, tanh_gaussian
 
