@@ -9,7 +9,7 @@ of the time left when it starts), SIGTERM / Ctrl-C stop it early: either way the
 was done (``stopped_by``: steps, time or signal).
 
 Counted on the device with no host sync per step, read every ``--read-every`` control steps:
-episodes ended by end reason (``kernels.task.END_REASONS``, ``info["end_reason"]``), the ones the
+episodes ended by end reason (``scenes.layout.END_REASONS``, ``info["end_reason"]``), the ones the
 env counted in its statistics (``env.outputs.count_finished``: every end but a non-finite one),
 faulted worlds (ended with a non-finite state, at least once) and fault events. Solver health
 (``Simulation.read_health``, not cleared within a phase): worlds with a capacity overflow, worlds

@@ -104,7 +104,7 @@ class BimanualEnv:
             "final_observation": self._final_obs,
             "curriculum": self.curriculum,
             "table_gap": wp.to_torch(self.sim.table_gap),  # of the episode now running
-            "end_reason": wp.to_torch(out.end_reason),  # kernels.task.END_REASONS[code]; 0 while running
+            "end_reason": wp.to_torch(out.end_reason),  # scenes.layout.END_REASONS[code]; 0 while running
             "safety_cost": wp.to_torch(out.safety_cost),  # taken off the reward (SafetyConfig); 0 when off
             "pressing_force": wp.to_torch(out.pressing_force),  # largest upward finger force [N]; 0 when off
         }

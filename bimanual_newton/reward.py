@@ -4,7 +4,7 @@ The torch twin of the rule in :func:`kernels.task.evaluate_task`: after each ste
 ``r = -#(active objects farther than d_eps from their goal) / m`` with ``m`` the number of
 active objects (at least 1), and success when every active object is within ``d_eps``. The
 distance ``d_eps`` is read from :class:`~bimanual_newton.config.TaskConfig` and the goal
-regions from :class:`~scenes.scene.SceneConfig`, so neither is written down a second time.
+regions from :class:`~scenes.config.SceneConfig`, so neither is written down a second time.
 
 Positions are in the observation's scene frame (``spaces``: origin between the tables at
 table-top height); distances are frame-independent, so world-frame positions work as well.

@@ -12,7 +12,7 @@ import warp as wp
 
 @wp.struct
 class TableLayout:
-    """The scene geometry the layout formulas read; built once from ``scenes.scene.SceneConfig``
+    """The scene geometry the layout formulas read; built once from ``scenes.config.SceneConfig``
     (``bimanual_newton.sim.table_layout``)."""
 
     table_width: float  # x extent of a table [m]
@@ -42,21 +42,21 @@ def arm_sign(arm: int) -> float:
 
 @wp.func
 def table_centre_x(arm: int, gap: float, layout: TableLayout) -> float:
-    """x of arm ``arm``'s table centre; the same formula as ``scenes.scene.SceneConfig.table_centre_x``."""
+    """x of arm ``arm``'s table centre; the same formula as ``scenes.config.SceneConfig.table_centre_x``."""
     return arm_sign(arm) * (0.5 * gap + 0.5 * layout.table_width)
 
 
 @wp.func
 def region_centre_x(arm: int, gap: float, layout: TableLayout) -> float:
     """x of the centre of arm ``arm``'s object and goal regions, TCP workspace and base
-    (``scenes.scene.SceneConfig.region_centre_x``)."""
+    (``scenes.config.SceneConfig.region_centre_x``)."""
     return arm_sign(arm) * layout.region_x
 
 
 @wp.func
 def region_cut(gap: float, extent_x: float, edge_margin: float, layout: TableLayout) -> wp.vec2:
     """(outward shift of the centre, x extent) of a region ``extent_x`` wide at ``region_centre_x``,
-    cut to stay ``edge_margin`` inside the table's inner edge (``scenes.scene.SceneConfig.region_cut``)."""
+    cut to stay ``edge_margin`` inside the table's inner edge (``scenes.config.SceneConfig.region_cut``)."""
     cut = wp.max(0.5 * gap + edge_margin - (region_centre_x(1, gap, layout) - 0.5 * extent_x), 0.0)
     return wp.vec2(0.5 * cut, extent_x - cut)
 
@@ -64,7 +64,7 @@ def region_cut(gap: float, extent_x: float, edge_margin: float, layout: TableLay
 @wp.func
 def cut_region_centre_x(arm: int, gap: float, shift: float, layout: TableLayout) -> float:
     """x of the centre of a cut region: ``region_centre_x`` moved outwards by ``shift`` (``region_cut``'s
-    first number; ``scenes.scene.SceneConfig.cut_region_centre_x``)."""
+    first number; ``scenes.config.SceneConfig.cut_region_centre_x``)."""
     return region_centre_x(arm, gap, layout) + arm_sign(arm) * shift
 
 

@@ -184,7 +184,7 @@ def test_attention_by_hand_equals_the_fused_kernel(symmetry):
 @pytest.mark.parametrize("mode,slots,fused", [("auto", 2, False), ("auto", 8, False), ("auto", 9, True),
                                                ("sdpa", 2, True), ("matmul", 9, False)])
 def test_which_attention_kernel_runs(monkeypatch, mode, slots, fused):
-    """auto is the softmax by hand up to 8 slots on every device (faster on the H100 too), fused above;
+    """auto is the softmax by hand up to 8 slots on every device (the faster one: benchmarks/RESULTS.md), fused above;
     sdpa and matmul are what they say at any size. Counted by wrapping torch's fused kernel."""
     calls = []
     fused_kernel = torch.nn.functional.scaled_dot_product_attention

@@ -101,7 +101,7 @@ class ReplayBuffer:
         """Store one collection step of every world (copies; the env's views may be overwritten).
 
         Args: tokens/next_tokens (N, K, 24), mask (N, K), action (N, 8), reward (N,),
-        terminated/truncated (N,) bool, end_reason (N,) int (``kernels.task.END_REASONS``), gap (N,) [m],
+        terminated/truncated (N,) bool, end_reason (N,) int (``scenes.layout.END_REASONS``), gap (N,) [m],
         cost (N,) the goal-free part already taken off ``reward`` (``info["safety_cost"]``; None: 0),
         which relabelling takes off every recomputed reward too.
         """

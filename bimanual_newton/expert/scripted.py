@@ -73,7 +73,7 @@ class ScriptedExpert:
 
     @torch.no_grad()
     def act(self, obs) -> torch.Tensor:
-        """Actions (N, 8) for the observation ``obs`` (an :class:`~bimanual_newton.env.Observation`)."""
+        """Actions (N, 8) for the observation ``obs`` (an :class:`~bimanual_newton.contract.Observation`)."""
         v = self._view(obs)
         self._update_holds(v)
         self._select(v)
