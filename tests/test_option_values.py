@@ -428,20 +428,20 @@ def test_log_every_3_logs_at_iterations_3_and_6_and_at_the_end(tmp_path):
 
 
 def test_eval_opposite_fixes_the_opposite_goal_probability_of_the_evaluation(tmp_path, monkeypatch):
-    from train import runner as runner_module
+    from train.evaluation import periodic
 
     runner = toy_runner(tmp_path, 1, eval_opposite=0.3)
     curriculum = runner.env.curriculum.clone()
     assert float(curriculum[1]) != pytest.approx(0.3)
     seen = {}
-    original = runner_module.first_episodes
+    original = periodic.first_episodes
 
     def first_episodes(env, policy, check_every):
         seen["curriculum"] = env.curriculum.tolist()
         return original(env, policy, check_every)
 
-    monkeypatch.setattr(runner_module, "first_episodes", first_episodes)
-    runner.evaluate()
+    monkeypatch.setattr(periodic, "first_episodes", first_episodes)
+    runner.evaluation.evaluate()
     assert seen["curriculum"] == pytest.approx([float(curriculum[0]), 0.3, float(curriculum[2])])
     assert torch.equal(runner.env.curriculum, curriculum), "the training curricula come back"
 

@@ -108,22 +108,23 @@ def test_an_overlapped_run_resumes(tmp_path):
     assert resumed.iteration == 8 and seen and min(seen) >= resumed.train.warmup_steps
 
 
-def test_the_periodic_evaluation_runs_at_the_fixed_task(tmp_path):
-    runner = tiny_toy_runner(tmp_path / "run", 1)
-    runner.train = type(runner.train)(**{**runner.train.__dict__, "eval_gap": 0.25, "eval_objects": 2})
+def test_the_periodic_evaluation_runs_at_the_fixed_task(tmp_path, monkeypatch):
+    from train.evaluation import periodic
+    from train.runner import Runner
+
+    built = tiny_toy_runner(tmp_path / "run", 1)
+    train = type(built.train)(**{**built.train.__dict__, "eval_gap": 0.25, "eval_objects": 2})
+    runner = Runner(built.env, built.agent, built.replay, train, built.configs)
     seen = {}
-    from train import runner as runner_module
 
     def first_episodes(env, policy, check_every):
         seen["curriculum"] = env.curriculum.tolist()
         return original(env, policy, check_every)
 
-    original = runner_module.first_episodes
-    runner_module.first_episodes, curriculum = first_episodes, runner.env.curriculum.clone()
-    try:
-        runner.evaluate()
-    finally:
-        runner_module.first_episodes = original
+    original = periodic.first_episodes
+    monkeypatch.setattr(periodic, "first_episodes", first_episodes)
+    curriculum = runner.env.curriculum.clone()
+    runner.evaluation.evaluate()
     assert seen["curriculum"] == pytest.approx([0.25, float(curriculum[1]), 2.0])
     assert torch.equal(runner.env.curriculum, curriculum), "the training curricula come back"
     with pytest.raises(ValueError, match="TrainConfig.eval_gap must be in"):

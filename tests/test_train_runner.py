@@ -10,7 +10,7 @@ import torch
 
 from train.cli import build_configs, build_runner, parse_args
 from train.replay import ReplayBuffer, ReplayConfig
-from train.runner import TrainConfig, update_budget, updates_for_ratio
+from train.runner import Runner, TrainConfig, update_budget, updates_for_ratio
 from bimanual_newton.toy import ToyEnv, scripted_actions
 
 TINY_YAML = """
@@ -80,15 +80,14 @@ def scripted_eval_runner(tmp_path, env_class=ToyEnv, side_env=False):
     """A runner on 16 one-block toy worlds (2 slots) whose agent acts by the scripted solver on even worlds and
     stands still on odd ones (idle: truncated after 10 steps), so episodes end at many steps, some
     successes, some not. It evaluates in the training env unless ``side_env``."""
-    runner = tiny_runner(tmp_path)
-    runner.train = dataclasses.replace(runner.train, side_env=side_env)
-    config = dataclasses.replace(runner.env.config, num_objects=1)
+    built = tiny_runner(tmp_path)
+    config = dataclasses.replace(built.env.config, num_objects=1)
     env = env_class(16, "cpu", config)
-    runner.env = env
-    runner.replay = ReplayBuffer(ReplayConfig(capacity=1024), env.num_envs, env.max_objects, "cpu")
+    replay = ReplayBuffer(ReplayConfig(capacity=1024), env.num_envs, env.max_objects, "cpu")
+    runner = Runner(env, built.agent, replay, dataclasses.replace(built.train, side_env=side_env), built.configs)
 
     def act(tokens, mask, deterministic=False):
-        actions = scripted_actions(runner.outside_env()._obs, config)
+        actions = scripted_actions(runner.outside.get()._obs, config)
         actions[1::2] = 0.0
         return actions
 
@@ -110,9 +109,9 @@ def test_early_exit_evaluation_counts_what_the_full_one_counts(tmp_path):
     for check_every in (0, 4):  # 0: all max_episode_length (25) steps
         env.generator.manual_seed(11)  # the same episodes in both
         env.steps_taken = 0
-        tables.append(runner.evaluate(check_every=check_every))
+        tables.append(runner.evaluation.evaluate(check_every=check_every))
         steps.append(env.steps_taken)
-        assert runner.eval_steps == env.steps_taken
+        assert runner.evaluation.steps == env.steps_taken
     full, early = tables
     assert steps[0] == env.max_episode_length == 25
     assert steps[1] < steps[0] and steps[1] % 4 == 0
@@ -128,7 +127,7 @@ def test_evaluation_leaves_curriculum_and_statistics_unchanged(tmp_path):
         obs = runner.collect(obs)
     before = [t.clone() for t in (env.curriculum, env.curriculum_stats, env.episode_stats)]
     assert before[1][..., 1].sum() > 0 and before[0][0] > env.config.table_gap
-    runner.evaluate(check_every=4)
+    runner.evaluation.evaluate(check_every=4)
     assert env.steps_taken > 30, "the evaluation ran episodes"
     for name, saved, now in zip(("curriculum", "curriculum_stats", "episode_stats"), before,
                                 (env.curriculum, env.curriculum_stats, env.episode_stats)):
@@ -148,29 +147,29 @@ def test_evaluation_in_a_side_env_leaves_the_training_worlds_running(tmp_path, s
         obs = runner.collect(obs)
     env.curriculum[0] = 0.123  # a training curriculum the side env must take over
     steps, tokens, open_rows = env.episode_step.clone(), obs.tokens.clone(), runner.replay._t.clone()
-    eval_env = runner.outside_env()
+    eval_env = runner.outside.get()
     assert (eval_env is env) != side_env and type(eval_env) is CurriculumToyEnv
     assert float(eval_env.curriculum[0]) == pytest.approx(0.123)
     eval_env.generator.manual_seed(11)
     env.steps_taken = 0
-    table = runner.evaluate(check_every=4)
+    table = runner.evaluation.evaluate(check_every=4)
     assert table[..., 1].sum() == 16 and 0 < table[..., 0].sum() < 16
     if side_env:
         assert env.steps_taken == 0, "the training env was stepped"
         assert torch.equal(env.episode_step, steps) and torch.equal(env._obs.tokens, tokens)
         assert torch.equal(runner.replay._t, open_rows), "the replay's open episodes were cut"
-        assert runner.restart_if_stepped(obs) is obs
+        assert runner.outside.restart_if_stepped(obs) is obs
     else:
         assert env.steps_taken > 0 and not torch.equal(env.episode_step, steps)
         env.episode_step.fill_(5)
-        runner.restart_if_stepped(obs)
+        runner.outside.restart_if_stepped(obs)
         assert not env.episode_step.any(), "after an evaluation in the training env its worlds restart"
     # The same episodes in the training env itself: the same table.
     (tmp_path / "reference").mkdir()
     reference, _ = scripted_eval_runner(tmp_path / "reference", CurriculumToyEnv)
     reference.env.curriculum[0] = 0.123
     reference.env.generator.manual_seed(11)
-    assert torch.equal(reference.evaluate(check_every=4), table)
+    assert torch.equal(reference.evaluation.evaluate(check_every=4), table)
 
 
 # --- what is stored at episode ends ---------------------------------------------------

@@ -160,7 +160,7 @@ def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
 
 
 def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
-    """Runner.evaluate: one deterministic episode per world, tabled by (objects, handovers); with the
+    """PeriodicEvaluation.evaluate: one deterministic episode per world, tabled by (objects, handovers); with the
     scripted solver as the policy every world succeeds; training statistics are left as they were."""
     from train.cli import build_configs, build_runner, parse_args
 
@@ -182,8 +182,8 @@ def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
     env = runner.env
     stats = env.episode_stats.clone()
     steps = env.episode_step.clone()
-    runner.agent.act = lambda tokens, mask, deterministic=False: scripted_actions(runner.outside_env()._obs, env.config)
-    table = runner.evaluate()
+    runner.agent.act = lambda tokens, mask, deterministic=False: scripted_actions(runner.outside.get()._obs, env.config)
+    table = runner.evaluation.evaluate()
     assert table[..., 1].sum() == 32 and table[..., 0].sum() == 32
     assert table[1, :2, 1].sum() == 32 and table[1, 1, 1] > table[1, 0, 1] > 0  # opposite goals at 0.8
     assert torch.equal(env.episode_stats, stats)
@@ -192,10 +192,11 @@ def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
 
 
 def test_best_checkpoint_keeps_the_best_evaluation_of_each_curriculum_stage(tmp_path):
-    """Runner.keep_best: a better evaluation replaces best.pt, a worse one does not, and once the
-    curricula moved on any evaluation replaces it (the task got harder); best.pt loads as a policy."""
+    """PeriodicEvaluation.keep_best: a better evaluation replaces best.pt, a worse one does not, and once
+    the curricula moved on any evaluation replaces it (the task got harder); best.pt loads as a policy."""
     from tests.toy_runs import tiny_toy_runner
     from train.policy import load_policy
+    from train.runner import BEST_NAME
 
     runner = tiny_toy_runner(tmp_path / "run", iterations=1)
     os.makedirs(runner.train.log_dir)
@@ -206,7 +207,10 @@ def test_best_checkpoint_keeps_the_best_evaluation_of_each_curriculum_stage(tmp_
             first.fill_(marker)  # tells the saved networks apart
         table = torch.zeros(3, 3, 2)
         table[1, 1] = torch.tensor([successes, 10.0])
-        return runner.keep_best(table)
+        kept = runner.evaluation.keep_best(table, runner.iteration)
+        if kept:  # as Runner.run does
+            runner.save(os.path.join(runner.train.log_dir, BEST_NAME))
+        return kept
 
     def saved() -> tuple[float, float]:
         state = torch.load(tmp_path / "run" / "best.pt", weights_only=False)

@@ -1,5 +1,6 @@
-"""Stepping the training env outside training (evaluation, expert demonstrations) without moving
-its curricula or its statistics."""
+"""Stepping an env outside training (evaluation, expert demonstrations) without moving the
+training curricula or statistics: :class:`OutsideEnv` picks the env (a second one like the
+training env, or the training env), :func:`held_curricula` holds its curricula still meanwhile."""
 
 from __future__ import annotations
 
@@ -30,3 +31,30 @@ def held_curricula(env, values: dict[int, float] | None = None) -> Iterator[None
         with torch.no_grad():
             for t, s in zip(kept, saved):
                 t.copy_(s)
+
+
+class OutsideEnv:
+    """Where evaluation and demo collection step (``TrainConfig.side_env``): a second env of the
+    training env's class, size and config, built on first use, so the training worlds keep their
+    episodes; or, without it, the training env itself, whose worlds then restart afterwards."""
+
+    def __init__(self, training_env, side_env: bool):
+        self.training_env = training_env
+        self.side_env = side_env
+        self._env = None  # the second env, once built
+
+    def get(self):
+        """The env to step, its curricula set to the training env's each time."""
+        if not self.side_env:
+            return self.training_env
+        env = self.training_env
+        if self._env is None:
+            self._env = type(env)(env.num_envs, str(env.torch_device), env.config)
+        with torch.no_grad():
+            self._env.curriculum.copy_(env.curriculum)
+        return self._env
+
+    def restart_if_stepped(self, obs):
+        """After evaluation or demo collection: a fresh start of every training world when they ran
+        in the training env (its worlds were reset), else the training observation as it was."""
+        return self.training_env.reset() if self._env is None else obs

@@ -77,6 +77,33 @@ class Distributed:
         return bool(t.item() > 0.5)
 
 
+def learner_tensors(agent) -> list[torch.Tensor]:
+    """The SAC learner's tensors that every rank must start from equal (a resume included): the
+    networks, the target critic and log α (the optimisers follow from the averaged gradients)."""
+    return [*agent.policy.parameters(), *agent.critic.parameters(), *agent.target_critic.parameters(),
+            agent.log_alpha.data]
+
+
+class CurriculumSync:
+    """The curricula of several ranks advancing together: each rank's env only counts its episodes
+    (``advance_curriculum_in_step`` off); after every env step :meth:`sync` adds every rank's new
+    episodes to :attr:`stats` and advances the curricula on those sums, the same on every rank."""
+
+    def __init__(self, env, distributed: Distributed):
+        self.env, self.distributed = env, distributed
+        env.advance_curriculum_in_step = False
+        self._counted = env.curriculum_stats.clone()  # the env's counts at the last sync
+        self.stats = torch.zeros_like(self._counted)
+        """The statistics the curricula advance on: every rank's episodes summed (checkpointed)."""
+
+    def sync(self):
+        local = self.env.curriculum_stats
+        new = local - self._counted
+        self._counted.copy_(local)
+        self.stats += self.distributed.sum_(new)
+        self.env.advance_curriculum(self.stats)
+
+
 def init_distributed(device: str | None) -> tuple[Distributed, str | None]:
     """Join the ``torchrun`` job named by the environment (RANK, WORLD_SIZE, LOCAL_RANK), if any.
 

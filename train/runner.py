@@ -1,5 +1,10 @@
 """The training loop: collect, store, update, evaluate, log, checkpoint (rsl_rl-style runner).
 
+:meth:`Runner.run` is the loop; beside it live :class:`train.logger.Logger` (the scalars, the
+progress line, ``metrics.jsonl`` and TensorBoard), :class:`train.evaluation.periodic.PeriodicEvaluation`
+(every ``eval_every`` iterations, and ``best.pt``) in a :class:`train.curricula.OutsideEnv`, and under
+several ranks :class:`train.distributed.CurriculumSync`.
+
 Each iteration runs ``steps_per_iteration`` env steps of every world with the stochastic policy
 (uniform random actions until the first update) and then ``Runner.updates_per_iteration`` SAC
 updates, as many as the replay ratio asks (:func:`updates_for_ratio`); the algorithm makes its
@@ -24,21 +29,20 @@ from dataclasses import dataclass
 
 import torch
 
-from bimanual_newton.config import finger_force_limit
 from bimanual_newton.contract import VecEnv
 
 from .checkpoint import check_resumable, provenance, read_checkpoint
-from .curricula import held_curricula
+from .curricula import OutsideEnv
 from .demos import collect_demos, demo_replay, expert_for
-from .distributed import Distributed
-from .evaluation.rounds import first_episodes, stratum_table
-from .metrics import MetricsWriter
+from .distributed import CurriculumSync, Distributed, learner_tensors
+from .evaluation.periodic import PeriodicEvaluation, fixed_task
+from .logger import Logger
 from .replay import ReplayBuffer, slot_extent
 from .sac import SAC
 
 CHECKPOINT_NAME = "checkpoint.pt"
 BEST_NAME = "best.pt"
-"""The checkpoint of the best evaluation so far (see :meth:`Runner.keep_best`)."""
+"""The checkpoint of the best evaluation so far (see :meth:`PeriodicEvaluation.keep_best`)."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +81,7 @@ class TrainConfig:
     checkpoint_minutes: float = 10.0
     eval_every: int = 0
     """Iterations between evaluations (0: none): one deterministic episode per world, success by
-    object count x handover count (``Runner.evaluate``), logged and on the progress line."""
+    object count x handover count (``PeriodicEvaluation.evaluate``), logged and on the progress line."""
     eval_objects: int = 0
     """Periodic evaluation at this many blocks (0: the object curriculum's current count), so a
     learning curve at one fixed task exists while the curricula move."""
@@ -153,11 +157,6 @@ def update_budget(train: TrainConfig, num_envs: int, batch_size: int) -> tuple[i
     return updates, batch_size * updates / transitions
 
 
-def overall_success(table: torch.Tensor) -> float:
-    """Successes over episodes of a (objects, handovers, [successes, episodes]) table (0 if empty)."""
-    return float(table[..., 0].sum() / table[..., 1].sum().clamp(min=1))
-
-
 class NonFiniteLosses(RuntimeError):
     """Raised by :meth:`Runner.run` after ``TrainConfig.max_nonfinite_streak`` non-finite updates in a row."""
 
@@ -173,33 +172,19 @@ class Runner:
         self.distributed = d = distributed or Distributed()
         agent.distributed = d
         self.generator = torch.Generator(device=self.device).manual_seed(train.seed + 1 + d.rank)
-        self.curriculum_stats = env.curriculum_stats
+        self.curriculum_sync = CurriculumSync(env, d) if d.active else None
+        self.curriculum_stats = self.curriculum_sync.stats if d.active else env.curriculum_stats
         """The statistics the curricula advance on: the env's own window, or under several ranks
-        their sum (``sync_curriculum``), while the env only counts episodes."""
-        if d.active:
-            env.advance_curriculum_in_step = False
-            self._counted = self.curriculum_stats.clone()  # the env's counts at the last sync
-            self.curriculum_stats = torch.zeros_like(self._counted)
+        their sum (:class:`~train.distributed.CurriculumSync`), while the env only counts episodes."""
         self.iteration = self.env_steps = 0
         self.train_seconds = 0.0
         self.first_losses: dict[str, float] | None = None
-        self.eval_steps = 0
-        """Env steps the last :meth:`evaluate` took (it stops once every world has finished)."""
-        self.eval_table: torch.Tensor | None = None
-        """The last :meth:`evaluate` table, logged (then cleared) by :meth:`log`."""
-        self.best: dict | None = None
-        """{"success", "curriculum", "iteration"} of the evaluation saved as ``best.pt``."""
         if train.eval_objects > env.max_objects:
             raise ValueError(f"TrainConfig.eval_objects {train.eval_objects} is more than the env's {env.max_objects} "
                              f"object slots")
         self.updates_per_iteration, self.replay_ratio = update_budget(train, env.num_envs, agent.config.batch_size)
         """Updates per iteration and the replay ratio (draws per stored transition) they give."""
-        self.force_limit = finger_force_limit(env.config)
-        """The env's finger force limit [N] when its safety cost is on (None: off)."""
-        self._safety_tally = torch.zeros(3, device=self.device)  # world-steps, of them over the force limit, cost
-        self._world_count = torch.tensor(float(env.num_envs), device=self.device)
         self._stop = False
-        self._writer = None
         self.phase_seconds: tuple[float, float | None] | None = None
         """(env, learner) seconds of the last timed iteration (the one before each log); (whole
         iteration, None) when it overlapped them."""
@@ -208,7 +193,12 @@ class Runner:
         self.demos = demo_replay(train.demos, env, self.device) if train.demos > 0 else None
         """The demo replay (``TrainConfig.demos``; None: none)."""
         self._expert = None
-        self._side_env = None  # :meth:`outside_env`, built on first use
+        self.outside = OutsideEnv(env, train.side_env)
+        """Where evaluation and demo collection step (``TrainConfig.side_env``)."""
+        self.evaluation = PeriodicEvaluation(self.outside, agent, replay, d, train.eval_every,
+                                             fixed_task(train.eval_gap, train.eval_opposite, train.eval_objects))
+        self.logger = Logger(env, agent, self.demos, d, train.log_dir, train.max_minutes, self.updates_per_iteration,
+                             self.replay_ratio)
         self.slots = env.max_objects
         """Token slots the learner runs (:meth:`update_slots`): the first ones, holding every active
         slot of the observation acted on and of every stored transition."""
@@ -217,7 +207,73 @@ class Runner:
         self._update_credit = 0.0  # updates owed but not yet run (:meth:`updates_due`)
         self._losses: dict[str, torch.Tensor] = {}  # the last update's
 
-    # --- loop -----------------------------------------------------------------------
+    def run(self) -> dict:
+        """Train until a limit, SIGINT or SIGTERM, then checkpoint; returns the last logged scalars."""
+        cfg, d = self.train, self.distributed
+        if d.is_main:
+            os.makedirs(cfg.log_dir, exist_ok=True)
+        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        obs = self.env.reset()  # before the clock: the first reset may compile the env's kernels
+        d.broadcast_(learner_tensors(self.agent))  # one starting point on every rank (a resume included)
+        start = last_log = last_ckpt = time.perf_counter()
+        if self.demos is not None:  # a resumed run refills them too; their time is training time
+            self.collect_demos()
+            obs = self.outside.restart_if_stepped(obs)
+        base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
+        losses, scalars = {}, {}
+        try:
+            while not self._should_stop(base_seconds + time.perf_counter() - start):
+                # Collect and update. The iteration before each log is timed phase by phase (two extra syncs).
+                timed = (self.iteration + 1) % cfg.log_every == 0
+                t0 = self._sync_time() if timed else 0.0
+                # Overlap from this run's second learning iteration: the first one captures or compiles the
+                # update, and after a resume or --init-from the replay must refill first (warmup_steps).
+                if cfg.overlap_collection and self.learned:
+                    obs, losses = self.collect_while_learning(obs)
+                    if timed:
+                        self.phase_seconds = (self._sync_time() - t0, None)
+                else:
+                    for _ in range(cfg.steps_per_iteration):
+                        obs = self.collect(obs)
+                    t1 = self._sync_time() if timed else 0.0
+                    if self.replay.added >= cfg.warmup_steps:
+                        losses = self.learn()
+                    if timed:
+                        self.phase_seconds = (t1 - t0, self._sync_time() - t1)
+                self.iteration += 1
+                if self.demos is not None and cfg.demo_refresh > 0 and self.iteration % cfg.demo_refresh == 0:
+                    self.collect_demos()
+                    obs = self.outside.restart_if_stepped(obs)
+                if self.evaluation.due(self.iteration):
+                    eval_start = time.perf_counter()
+                    table = self.evaluation.evaluate()
+                    if self.evaluation.keep_best(table, self.iteration):
+                        self.save(os.path.join(cfg.log_dir, BEST_NAME))
+                    obs = self.outside.restart_if_stepped(obs)
+                    start += time.perf_counter() - eval_start  # evaluation is not training time
+                    last_log += time.perf_counter() - eval_start
+                now = time.perf_counter()
+                self.train_seconds = base_seconds + now - start
+                if self.iteration % cfg.log_every == 0 or (not d.active and self._limit_reached(self.train_seconds)):
+                    dt = max(now - last_log, 1e-9)
+                    scalars = self.logger.log(
+                        iteration=self.iteration, env_steps=self.env_steps, train_seconds=self.train_seconds,
+                        losses=losses, steps_per_s=(self.env_steps - log_steps) / dt,
+                        updates_per_s=(self.agent.updates - log_updates) / dt, slots=self.slots,
+                        phase_seconds=self.phase_seconds, evaluation=self.evaluation.take_scalars())
+                    last_log, log_steps, log_updates = now, self.env_steps, self.agent.updates
+                    self.check_nonfinite()
+                if cfg.checkpoint_minutes > 0 and now - last_ckpt > 60 * cfg.checkpoint_minutes and d.is_main:
+                    self.save()
+                    last_ckpt = now
+        finally:
+            self.save()
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+            self.logger.close()
+        return scalars
+
+    # --- one iteration: collect, store, update ---------------------------------------
     def collect(self, obs):
         """One env step of every world with the current policy; stores the transitions."""
         tokens, mask, action = self.act(obs)
@@ -266,49 +322,20 @@ class Runner:
     def store(self, tokens, mask, action, result):
         """Store one step's transitions (``result``: what ``env.step`` returned); the next observation."""
         obs = self.replay.add_step(tokens, mask, action, result)
-        info = result[4]
-        if self.force_limit is not None:
-            over = (info["pressing_force"] > self.force_limit).sum()
-            self._safety_tally += torch.stack((self._world_count, over.float(), info["safety_cost"].sum()))
+        self.logger.count_step(result[4])
         self.env_steps += tokens.shape[0] * self.distributed.world_size
-        if self.distributed.active:
-            self.sync_curriculum()
+        if self.curriculum_sync is not None:
+            self.curriculum_sync.sync()
         return obs
-
-    def sync_curriculum(self):
-        """Add every rank's episodes since the last sync to the shared statistics, then advance the
-        curricula on them: the same sums and the same rule on every rank, so they advance together."""
-        local = self.env.curriculum_stats
-        new = local - self._counted
-        self._counted.copy_(local)
-        self.curriculum_stats += self.distributed.sum_(new)
-        self.env.advance_curriculum(self.curriculum_stats)
 
     def update(self) -> dict[str, torch.Tensor]:
         """One learner update from the replay (the algorithm makes its own batch: :meth:`SAC.update`)."""
         return self.agent.update(self.replay, self.generator, slots=self.slots, demos=self.demos)
 
-    def outside_env(self) -> VecEnv:
-        """The env evaluation and demo collection step (``TrainConfig.side_env``): a second env like
-        the training env, its curricula set to the training env's each time, or the training env."""
-        if not self.train.side_env:
-            return self.env
-        env = self.env
-        if self._side_env is None:
-            self._side_env = type(env)(env.num_envs, str(env.torch_device), env.config)
-        with torch.no_grad():
-            self._side_env.curriculum.copy_(env.curriculum)
-        return self._side_env
-
-    def restart_if_stepped(self, obs):
-        """After evaluation or demo collection: a fresh start of every training world when they ran
-        in the training env (its worlds were reset), else the training observation as it was."""
-        return self.env.reset() if self._side_env is None else obs
-
     def collect_demos(self) -> int:
-        """Fill the demo replay with the expert (:func:`train.demos.collect_demos`) in
-        :meth:`outside_env`; env steps taken. Then :meth:`restart_if_stepped`."""
-        env = self.outside_env()
+        """Fill the demo replay with the expert (:func:`train.demos.collect_demos`) in the outside
+        env; env steps taken. Then :meth:`OutsideEnv.restart_if_stepped`."""
+        env = self.outside.get()
         if self._expert is None:
             self._expert = expert_for(env)
         return collect_demos(env, self.demos, self._expert, self.train.demos,
@@ -334,119 +361,7 @@ class Runner:
                 self.first_losses = {k: float(v) for k, v in self._losses.items()}
         return self._losses
 
-    def run(self) -> dict:
-        """Train; returns the last logged scalars."""
-        cfg = self.train
-        d = self.distributed
-        if d.is_main:
-            os.makedirs(cfg.log_dir, exist_ok=True)
-        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        obs = self.env.reset()  # before the clock: the first reset may compile the env's kernels
-        d.broadcast_(self._shared_tensors())  # one starting point on every rank (a resume included)
-        start = last_log = last_ckpt = time.perf_counter()
-        if self.demos is not None:  # a resumed run refills them too; their time is training time
-            self.collect_demos()
-            obs = self.restart_if_stepped(obs)
-        base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
-        losses, scalars = {}, {}
-        try:
-            while not self._should_stop(base_seconds + time.perf_counter() - start):
-                # The iteration before each log is timed phase by phase (two extra syncs per log).
-                timed = (self.iteration + 1) % cfg.log_every == 0
-                t0 = self._sync_time() if timed else 0.0
-                # Overlap from this run's second learning iteration: the first one captures or compiles the
-                # update, and after a resume or --init-from the replay must refill first (warmup_steps).
-                if cfg.overlap_collection and self.learned:
-                    obs, losses = self.collect_while_learning(obs)
-                    if timed:
-                        self.phase_seconds = (self._sync_time() - t0, None)
-                else:
-                    for _ in range(cfg.steps_per_iteration):
-                        obs = self.collect(obs)
-                    t1 = self._sync_time() if timed else 0.0
-                    if self.replay.added >= cfg.warmup_steps:
-                        losses = self.learn()
-                    if timed:
-                        self.phase_seconds = (t1 - t0, self._sync_time() - t1)
-                self.iteration += 1
-                if self.demos is not None and cfg.demo_refresh > 0 and self.iteration % cfg.demo_refresh == 0:
-                    self.collect_demos()
-                    obs = self.restart_if_stepped(obs)
-                if cfg.eval_every > 0 and self.iteration % cfg.eval_every == 0:
-                    eval_start = time.perf_counter()
-                    self.eval_table = self.evaluate()
-                    self.keep_best(self.eval_table)
-                    obs = self.restart_if_stepped(obs)
-                    start += time.perf_counter() - eval_start  # evaluation is not training time
-                    last_log += time.perf_counter() - eval_start
-                now = time.perf_counter()
-                self.train_seconds = base_seconds + now - start
-                if self.iteration % cfg.log_every == 0 or (not d.active and self._limit_reached(self.train_seconds)):
-                    dt = max(now - last_log, 1e-9)
-                    scalars = self.log(losses, (self.env_steps - log_steps) / dt, (self.agent.updates - log_updates) / dt)
-                    last_log, log_steps, log_updates = now, self.env_steps, self.agent.updates
-                    self.check_nonfinite()
-                if cfg.checkpoint_minutes > 0 and now - last_ckpt > 60 * cfg.checkpoint_minutes and d.is_main:
-                    self.save()
-                    last_ckpt = now
-        finally:
-            self.save()
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-            if self._writer:
-                self._writer.close()
-        return scalars
-
-    @torch.no_grad()
-    def evaluate(self, check_every: int = 16) -> torch.Tensor:
-        """One episode per world with the deterministic policy, in :meth:`outside_env`
-        (:func:`train.evaluation.first_episodes`, the code ``python -m train.evaluate`` counts with).
-
-        Restarts every world of that env (``env.reset()``); when it is the training env the replay
-        ends its running episodes there, so no "future" step crosses the cut (the caller restarts the
-        training worlds, :meth:`restart_if_stepped`). Nothing of the evaluation is stored. Stops once every
-        world has finished its first episode, read every ``check_every`` steps (one host sync each;
-        0: always ``max_episode_length`` steps): later steps would count nothing. The env's
-        ``curriculum``, ``episode_stats`` and ``curriculum_stats`` are restored afterwards (the
-        sim's step advances its curricula), so the curricula and the training statistics see
-        training episodes only. Returns the (K+1, K+1, 2) table [objects, handovers] =
-        (successes, episodes), each world's first episode counted once; ``eval_steps`` is the
-        number of env steps it took.
-        """
-        env = self.outside_env()
-        if env is self.env:
-            self.replay.end_episodes()
-
-        def policy(obs):
-            return self.agent.act(obs.tokens, obs.object_mask, deterministic=True)
-
-        with held_curricula(env, self.eval_task()):
-            episodes = first_episodes(env, policy, check_every)
-        self.eval_steps = episodes.steps
-        return self.distributed.sum_(stratum_table(episodes, env.max_objects)).cpu()
-
-    def eval_task(self) -> dict[int, float]:
-        """{curriculum slot: value} the periodic evaluation fixes (``TrainConfig.eval_*``; slots in
-        ``VecEnv.curriculum`` order: gap, opposite-goal probability, object count)."""
-        cfg = self.train
-        fixed = {0: cfg.eval_gap if cfg.eval_gap >= 0.0 else None,
-                 1: cfg.eval_opposite if cfg.eval_opposite >= 0.0 else None,
-                 2: float(cfg.eval_objects) if cfg.eval_objects > 0 else None}
-        return {i: v for i, v in fixed.items() if v is not None}
-
-    def keep_best(self, table: torch.Tensor) -> bool:
-        """Save ``best.pt`` when an evaluation beats the best one at the same curriculum values, or
-        the curricula moved on since (they only advance, so a later stage is the harder task).
-        Success on a fresh SAC run swings by several points between evaluations; this keeps the
-        policy a user wants rather than whichever the time limit happened to stop at."""
-        success = overall_success(table)
-        curriculum = self.env.curriculum.tolist()
-        if self.best is not None and self.best["curriculum"] == curriculum and success <= self.best["success"]:
-            return False
-        self.best = {"success": success, "curriculum": curriculum, "iteration": self.iteration}
-        self.save(os.path.join(self.train.log_dir, BEST_NAME))
-        return True
-
+    # --- stopping -------------------------------------------------------------------
     def check_nonfinite(self):
         """At a logging point: say how many updates were skipped for non-finite values since the last
         one, and raise :class:`NonFiniteLosses` once a streak reached ``max_nonfinite_streak``."""
@@ -483,85 +398,20 @@ class Runner:
         at_log_point = self.iteration > 0 and self.iteration % cfg.log_every == 0
         return at_log_point and d.agree(self._stop or self._limit_reached(seconds), self.device)
 
-    def _shared_tensors(self) -> list[torch.Tensor]:
-        a = self.agent
-        return [*a.policy.parameters(), *a.critic.parameters(), *a.target_critic.parameters(), a.log_alpha.data]
-
     def _iterations_done(self) -> bool:
         return self.train.max_iterations > 0 and self.iteration >= self.train.max_iterations
 
     def _limit_reached(self, seconds: float) -> bool:
         return self._iterations_done() or (self.train.max_minutes > 0 and seconds >= 60 * self.train.max_minutes)
 
-    # --- logging --------------------------------------------------------------------
+    # --- the shared statistics, read through the runner by tests/distributed_worker.py ---
     def success_table(self) -> torch.Tensor:
-        """(K+1, K+1, 2) [objects, handovers] = (successes, episodes) since the last log, all ranks."""
-        return self.distributed.sum_(self.env.episode_stats.detach().clone()).cpu()
+        """:meth:`Logger.success_table`: this window's episodes of every rank."""
+        return self.logger.success_table()
 
-    def log(self, losses: dict, steps_per_s: float, updates_per_s: float) -> dict:
-        """Scalars of the last ``log_every`` iterations; rank 0 prints and writes them (every rank calls)."""
-        stats = self.success_table()
-        self.env.clear_episode_stats()
-        scalars = {k: float(v) for k, v in losses.items()}
-        done = stats[..., 1].sum()
-        scalars["success/all"] = float(stats[..., 0].sum() / done) if done > 0 else float("nan")
-        for n, h in (stats[..., 1] > 0).nonzero().tolist():
-            scalars[f"success/n{n}_h{h}"] = float(stats[n, h, 0] / stats[n, h, 1])
-        cur = self.env.curriculum_values  # one device read per log
-        for key, value in cur.items():
-            scalars[f"curriculum/{key}"] = value
-        scalars.update({"perf/env_steps_per_s": steps_per_s, "perf/updates_per_s": updates_per_s,
-                        "perf/replay_ratio": self.replay_ratio, "perf/slots": float(self.slots)})
-        split = ""
-        if self.phase_seconds is not None and self.phase_seconds[1] is None:  # overlapped: one number
-            scalars["perf/overlapped_ms_per_iteration"] = 1e3 * self.phase_seconds[0]
-            split = f" | env beside learner {1e3 * self.phase_seconds[0]:.1f} ms"
-        elif self.phase_seconds is not None:
-            env_s, learn_s = self.phase_seconds
-            scalars.update({"perf/env_ms_per_iteration": 1e3 * env_s, "perf/learner_ms_per_iteration": 1e3 * learn_s})
-            split = f" | env {1e3 * env_s:.1f} ms learner {1e3 * learn_s:.1f} ms"
-        if self.force_limit is not None:
-            steps, over, cost = self.distributed.sum_(self._safety_tally.clone()).tolist()
-            self._safety_tally.zero_()
-            scalars["safety/over_force_share"] = over / max(steps, 1.0)
-            scalars["safety/cost_per_step"] = cost / max(steps, 1.0)
-            split += f" | force>{self.force_limit:g}N {scalars['safety/over_force_share']:.3f}"
-        if self.demos is not None:
-            scalars["demos/fraction"] = self.agent.demo_rows() / self.agent.config.batch_size
-            scalars["demos/stored"] = float(len(self.demos))
-            scalars["perf/online_replay_ratio"] = self.replay_ratio * (1.0 - scalars["demos/fraction"])
-            split += (f" | demos {scalars['demos/fraction']:.2f} of each batch (online ratio "
-                      f"{scalars['perf/online_replay_ratio']:.1f}), {len(self.demos):,} stored")
-        evaluated = ""
-        if self.eval_table is not None:
-            table, self.eval_table = self.eval_table, None
-            scalars["eval/success"] = overall_success(table)
-            scalars["eval/steps"] = self.eval_steps
-            for n, h in (table[..., 1] > 0).nonzero().tolist():
-                scalars[f"eval/n{n}_h{h}"] = float(table[n, h, 0] / table[n, h, 1])
-            evaluated = f" | eval {scalars['eval/success']:.3f}"
-        if not self.distributed.is_main:
-            return scalars
-        self.write_scalars({**scalars, "time/train_seconds": self.train_seconds})
-        eta = ""
-        if self.train.max_minutes > 0:
-            left = max(60 * self.train.max_minutes - self.train_seconds, 0)
-            eta = f" | ETA {int(left // 60)}:{int(left % 60):02d}"
-        print(f"it {self.iteration} | steps {self.env_steps:,} | {steps_per_s:,.0f} steps/s | {updates_per_s:.1f} upd/s"
-              f" (ratio {self.replay_ratio:.1f}: {self.updates_per_iteration}/it, {self.agent.update_mode},"
-              f" {self.slots}/{self.env.max_objects} slots)"
-              f" | success {scalars['success/all']:.3f} ({int(done)} ep){evaluated} | gap {cur['table_gap']:.2f}"
-              f" opp {cur['opposite_goal_prob']:.2f} obj {cur['object_count']:.2f}"
-              f" | q {scalars.get('q/mean', float('nan')):.2f} alpha {scalars.get('alpha', float('nan')):.4f}{split}{eta}",
-              flush=True)
-        return scalars
-
-    def write_scalars(self, scalars: dict[str, float]):
-        """One line of ``metrics.jsonl`` in the log dir (always) and TensorBoard scalars (when
-        the tensorboard package is installed), at the current env-step count."""
-        if self._writer is None:
-            self._writer = MetricsWriter(self.train.log_dir)
-        self._writer.write(self.env_steps, scalars)
+    def sync_curriculum(self):
+        """:meth:`CurriculumSync.sync` (several ranks only)."""
+        self.curriculum_sync.sync()
 
     # --- checkpoints ----------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -574,7 +424,7 @@ class Runner:
             "rng": {"torch": torch.get_rng_state(), "cuda": cuda, "generator": self.generator.get_state()},
             "configs": {k: dataclasses.asdict(v) for k, v in self.configs.items()},
             "replay": "not saved: refilled after a resume",
-            "best": self.best,
+            "best": self.evaluation.best,
             "provenance": provenance(),
         }
 
@@ -616,7 +466,7 @@ class Runner:
         state = self._load_learner(path)
         c = state["counters"]
         self.iteration, self.env_steps, self.train_seconds = c["iteration"], c["env_steps"], c["train_seconds"]
-        self.best = state.get("best")
+        self.evaluation.best = state.get("best")
         with torch.no_grad():
             self.env.curriculum.copy_(state["curriculum"])
             self.curriculum_stats.copy_(state["curriculum_stats"])

@@ -1,7 +1,7 @@
 """One evaluation round: every world runs its first episode with a deterministic policy.
 
 The one place that counts "success by blocks x handovers": the trainer's periodic evaluation
-(:meth:`train.runner.Runner.evaluate`) and ``python -m train.evaluate`` both call
+(:meth:`train.evaluation.periodic.PeriodicEvaluation.evaluate`) and ``python -m train.evaluate`` both call
 :func:`first_episodes` and bin its episodes with :func:`stratum_table`.
 
 Nothing syncs with the host per step (the running episode's block and handover counts are read
