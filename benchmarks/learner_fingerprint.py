@@ -64,7 +64,15 @@ def record(iterations: int = 40) -> dict[str, np.ndarray]:
     flatten(counters, "counters", out)
     for key in ("rng", "curriculum", "curriculum_stats", "configs"):  # configs: what the command line made
         flatten(state.get(key), key, out)
-    return out
+    out.pop("configs/train/log_dir")  # a fresh temporary folder each run
+    return {k: np.atleast_1d(v) for k, v in out.items()}
+
+
+def without(data: dict[str, np.ndarray], prefixes: list[str]) -> dict[str, np.ndarray]:
+    """``data`` less the arrays whose key starts with one of ``prefixes`` (e.g. a config field a
+    change removed on purpose) and less the log dir of files written before it was left out."""
+    drop = (*prefixes, "configs/train/log_dir")
+    return {k: v for k, v in data.items() if not k.startswith(drop)}
 
 
 def main(argv=None):
@@ -72,12 +80,15 @@ def main(argv=None):
     parser.add_argument("--out", required=True)
     parser.add_argument("--compare", default=None, metavar="NPZ")
     parser.add_argument("--iterations", type=int, default=40)
+    parser.add_argument("--ignore", nargs="*", default=[], metavar="PREFIX",
+                        help="leave out arrays whose key starts with PREFIX (e.g. configs/env/task/table_split)")
     args = parser.parse_args(argv)
     data = record(args.iterations)
     np.savez(args.out, **data)
     print(f"wrote {args.out}: {len(data)} arrays after {args.iterations} iterations")
     if args.compare:
-        diff = compare(dict(np.load(args.compare)), data)
+        before = {k: np.atleast_1d(v) for k, v in np.load(args.compare).items()}
+        diff = compare(without(before, args.ignore), without(data, args.ignore))
         print("identical" if diff is None else f"DIFFERENT: {diff}")
         sys.exit(0 if diff is None else 1)
 
