@@ -21,10 +21,10 @@ def run_rank(rank: int, world_size: int, port: int, out_dir: str, iterations: in
     env = runner.env
     env.episode_stats.zero_()
     env.episode_stats[1, 0] = torch.tensor([rank + 1.0, 10.0])
-    table = runner.success_table()
+    table = runner.logger.success_table()
     env.curriculum_stats[1, 1] += torch.tensor([2.0 * (rank + 1), 4.0])
     before = runner.curriculum_stats.clone()
-    runner.sync_curriculum()
+    runner.curriculum_sync.sync()
     params = torch.cat([p.detach().reshape(-1) for p in runner.agent.policy.parameters()]
                        + [p.detach().reshape(-1) for p in runner.agent.critic.parameters()])
     torch.save({"params": params, "table": table, "curriculum_added": runner.curriculum_stats - before,

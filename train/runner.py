@@ -404,15 +404,6 @@ class Runner:
     def _limit_reached(self, seconds: float) -> bool:
         return self._iterations_done() or (self.train.max_minutes > 0 and seconds >= 60 * self.train.max_minutes)
 
-    # --- the shared statistics, read through the runner by tests/distributed_worker.py ---
-    def success_table(self) -> torch.Tensor:
-        """:meth:`Logger.success_table`: this window's episodes of every rank."""
-        return self.logger.success_table()
-
-    def sync_curriculum(self):
-        """:meth:`CurriculumSync.sync` (several ranks only)."""
-        self.curriculum_sync.sync()
-
     # --- checkpoints ----------------------------------------------------------------
     def state_dict(self) -> dict:
         cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
