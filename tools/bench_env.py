@@ -33,14 +33,18 @@ import torch
 import warp as wp
 
 from bimanual_newton import ActionConfig, BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
+from bimanual_newton.cli import (
+    ArgumentParser, add_config_flags, add_scene_args, add_sim_args, add_timing_args, append_result, check_device,
+    check_timing_args, configure_warp, health_fields, health_line, one_line_errors, scene_config, sim_config,
+    tool_config, world_counts,
+)
 from bimanual_newton.config import SafetyConfig
 from scenes.scene import SceneConfig
-from bimanual_newton.cli import (
-    ArgumentParser, check_device, check_timing_args, one_line_errors, add_scene_args, add_sim_args, add_timing_args, append_result, configure_warp, health_fields, health_line, scene_config,
-    sim_config, world_counts,
-)
 from bimanual_newton.timing import kernel_profile, time_steps
 
+ALIASES = {"--substep-ik": "action.substep_ik", "--safety": "safety.enabled"}
+"""Switches of ``--action.substep-ik on`` (an IK solve every substep) and ``--safety.enabled on``
+(finger contact forces measured every step)."""
 ACTION_POOL = 16
 """Distinct random action batches cycled through while timing."""
 
@@ -104,8 +108,9 @@ def print_profile(label: str, rows: list[tuple[str, float, int]], top: int = 15)
 
 def bench(num_worlds: int, args) -> dict:
     cfg = EnvConfig(curriculum=CurriculumConfig(mode="fixed", objects_initial=args.objects, objects_final=args.objects),
-                    sim=sim_config(args), scene=scene_config(args), action=ActionConfig(substep_ik=args.substep_ik),
-                    safety=SafetyConfig(enabled=args.safety), seed=args.seed)
+                    sim=sim_config(args), scene=scene_config(args),
+                    action=tool_config(args, "action", ActionConfig, ALIASES),
+                    safety=tool_config(args, "safety", SafetyConfig, ALIASES), seed=args.seed)
     t0 = time.perf_counter()
     env = make_env(num_worlds, device=args.device, config=cfg)
     build_s = time.perf_counter() - t0
@@ -139,8 +144,8 @@ def bench(num_worlds: int, args) -> dict:
         "device": wp.get_device(dev).name,
         "num_worlds": num_worlds,
         "objects": args.objects,
-        "substep_ik": args.substep_ik,
-        "safety": args.safety,
+        "substep_ik": cfg.action.substep_ik,
+        "safety": cfg.safety.enabled,
         "env_control_steps_per_s": num_worlds / env_s,
         "physics_control_steps_per_s": num_worlds / physics_s,
         "env_step_ms": 1e3 * env_s,
@@ -183,11 +188,10 @@ def main(argv=None):
     p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_timing_args(p)
     add_sim_args(p)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=EnvConfig.seed, help="EnvConfig.seed")
     add_scene_args(p)
+    add_config_flags(p, {"action": ActionConfig, "safety": SafetyConfig}, ALIASES, switches=tuple(ALIASES))
     p.add_argument("--profile", action="store_true", help="also print per-kernel GPU time (CUDA only)")
-    p.add_argument("--substep-ik", action="store_true", help="ActionConfig.substep_ik: an IK solve every substep")
-    p.add_argument("--safety", action="store_true", help="SafetyConfig on: finger contact forces measured every step")
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args(argv)
     configure_warp(args)

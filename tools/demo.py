@@ -145,9 +145,10 @@ def main(argv: list[str] | None = None):
     parser.add_argument("--num-envs", type=int, default=2)
     parser.add_argument("--task", choices=sorted(OPPOSITE), default="handover")
     parser.add_argument("--objects", type=int, default=1, help="blocks per episode")
-    parser.add_argument("--gap", type=float, default=0.10, help="table gap [m] (CurriculumConfig.gap_initial)")
+    parser.add_argument("--gap", type=float, default=CurriculumConfig.gap_initial,
+                        help=f"table gap [m] (default {CurriculumConfig.gap_initial:g}: CurriculumConfig.gap_initial)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes to run (default: one per world)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=EnvConfig.seed, help="EnvConfig.seed of the episodes")
     parser.add_argument("--handover-first", action="store_true", help="expert: handover blocks before local ones")
     parser.add_argument("--export-usd", default=None, metavar="PATH", help="write the rollout to this USD file")
     parser.add_argument("--usd-worlds", default="0", help="comma-separated worlds to record, or 'all'")

@@ -1,14 +1,17 @@
-"""``python -m train`` (or ``python -m train.sac``): flags and YAML into config dataclasses, then env,
+"""``python -m train.sac`` (or ``python -m train``): flags and YAML into config dataclasses, then env,
 agent and runner. Quiet like the tools: Warp's module-load lines only with ``--verbose``.
 
-A YAML file (``--config``) has one optional section per config: ``train``, ``sac``, ``network``,
-``replay``, ``relabel``, ``env`` (:class:`bimanual_newton.EnvConfig`) and ``toy``
-(:class:`bimanual_newton.toy.ToyConfig`); unknown keys are rejected by name. Settings layer, later ones
-winning: the dataclass defaults, the checkpoint's configs (``--resume``), ``--preset``, the YAML
-file, the flags given on the command line.
+Every field of every config is a flag, generated from the dataclass (:func:`bimanual_newton.cli.add_config_flags`):
+``--<section>.<field>`` for the sections ``train``, ``sac``, ``network``, ``replay``, ``relabel``,
+``env`` (:class:`bimanual_newton.EnvConfig`, nested: ``--env.task.steps-after-success``) and ``toy``
+(:class:`bimanual_newton.toy.ToyConfig`, with ``--env toy``); its help is the field's docstring and
+its default the dataclass's. The short flags of :data:`ALIASES` (``--num-envs``, ``--relabel``, ...)
+are the same flags. A YAML file (``--config``) has the same sections; unknown keys are rejected by
+name. Settings layer, later ones winning: the dataclass defaults, the checkpoint's configs
+(``--resume``, ``--init-from``), ``--preset``, the YAML file, the flags given on the command line.
 
 Bad input (a value out of range, a missing file, a device this machine lacks, a corrupt or
-mismatching checkpoint) ends the program with one line on stderr and exit status 2
+mismatching checkpoint) ends the program with one line on stderr naming the flag and exit status 2
 (:mod:`bimanual_newton.cli`); a run stopped by non-finite losses exits with status 1.
 """
 
@@ -23,39 +26,44 @@ import time
 
 import torch
 
-from bimanual_newton.cli import ArgumentParser, check_device, configure_warp, one_line_errors, usage_error
+from bimanual_newton import cli as flags
+from bimanual_newton.cli import ArgumentParser, check_device, configure_warp, one_line_errors
 from bimanual_newton.config import EnvConfig, config_from_dict  # the project's one config loader
+from bimanual_newton.toy import ToyConfig
 
 from .checkpoint import CheckpointError, check_resumable, config_changes, describe, read_checkpoint, saved_defaults
 from .distributed import Distributed, init_distributed, shutdown_distributed
-from .networks import ATTENTION_MODES, NetworkConfig
-from .relabel import MOVED_RULES, RELABEL_MODES, RelabelConfig
+from .networks import NetworkConfig
+from .relabel import RelabelConfig
 from .replay import Batch, ReplayBuffer, ReplayConfig
 from .runner import BEST_NAME, CHECKPOINT_NAME, NonFiniteLosses, Runner, TrainConfig, update_budget, updates_for_ratio
-from .sac import COMPILE_MODES, SAC, UPDATE_MODES, SACConfig, check_one_process
-from .symmetry import SYMMETRY_MODES
+from .sac import SAC, SACConfig, check_one_process
 
 SECTIONS = {"train": TrainConfig, "sac": SACConfig, "network": NetworkConfig, "replay": ReplayConfig,
             "relabel": RelabelConfig}
+ENV_SECTIONS = {"env": EnvConfig, "toy": ToyConfig}
+"""The env's config: ``env`` with ``--env sim``, ``toy`` with ``--env toy`` (its seed is ``train.seed``)."""
 PROG = "python -m train.sac"
-FLAGS = {  # section -> {config field: flag}; the flag's argparse dest is its name less "--", "-" as "_"
-    "train": {"env": "--env", "num_envs": "--num-envs", "device": "--device", "seed": "--seed",
-              "max_minutes": "--max-minutes", "max_iterations": "--max-iterations", "log_dir": "--log-dir",
-              "updates_per_iteration": "--updates-per-iteration",
-              "replay_ratio": "--replay-ratio", "log_every": "--log-every",
-              "checkpoint_minutes": "--checkpoint-minutes", "eval_every": "--eval-every",
-              "eval_objects": "--eval-objects", "eval_gap": "--eval-gap", "eval_opposite": "--eval-opposite",
-              "demos": "--demos", "demo_refresh": "--demo-refresh",
-              "max_nonfinite_streak": "--max-nonfinite-streak", "overlap_collection": "--overlap-collection"},
-    "sac": {"batch_size": "--batch-size", "compile": "--compile", "bf16": "--bf16", "tf32": "--tf32",
-            "demo_fraction": "--demo-fraction", "compile_mode": "--compile-mode", "fused_adam": "--fused-adam", "update_mode": "--update-mode", "target_entropy": "--target-entropy",
-            "log_alpha_clamp": "--log-alpha-clamp"},
-    "network": {"symmetry": "--symmetry", "attention": "--attention"},
-    "replay": {"capacity": "--capacity"},
-    "relabel": {"mode": "--relabel", "moved_rule": "--moved-rule", "fresh_air_prob": "--fresh-air-prob"},
+ALIASES = {  # short flag: the field it sets (the same flag as --<field>; spelling and syntax kept from before)
+    "--env": "train.env", "--num-envs": "train.num_envs", "--device": "train.device", "--seed": "train.seed",
+    "--max-minutes": "train.max_minutes", "--max-iterations": "train.max_iterations", "--log-dir": "train.log_dir",
+    "--updates-per-iteration": "train.updates_per_iteration", "--replay-ratio": "train.replay_ratio",
+    "--log-every": "train.log_every", "--checkpoint-minutes": "train.checkpoint_minutes",
+    "--eval-every": "train.eval_every", "--eval-objects": "train.eval_objects", "--eval-gap": "train.eval_gap",
+    "--eval-opposite": "train.eval_opposite", "--demos": "train.demos", "--demo-refresh": "train.demo_refresh",
+    "--max-nonfinite-streak": "train.max_nonfinite_streak", "--overlap-collection": "train.overlap_collection",
+    "--batch-size": "sac.batch_size", "--compile": "sac.compile", "--compile-mode": "sac.compile_mode",
+    "--bf16": "sac.bf16", "--tf32": "sac.tf32", "--fused-adam": "sac.fused_adam", "--update-mode": "sac.update_mode",
+    "--demo-fraction": "sac.demo_fraction", "--target-entropy": "sac.target_entropy",
+    "--log-alpha-clamp": "sac.log_alpha_clamp",
+    "--symmetry": "network.symmetry", "--attention": "network.attention",
+    "--capacity": "replay.capacity",
+    "--relabel": "relabel.mode", "--moved-rule": "relabel.moved_rule", "--fresh-air-prob": "relabel.fresh_air_prob",
+    "--safety": "env.safety.enabled", "--finger-force-limit": "env.safety.finger_force_limit",
+    "--force-penalty": "env.safety.force_penalty",
 }
-SAFETY_FLAGS = {"enabled": "--safety", "finger_force_limit": "--finger-force-limit", "force_penalty": "--force-penalty"}
-"""``EnvConfig.safety`` fields set by flags."""
+SWITCHES = ("--overlap-collection", "--compile", "--bf16", "--fused-adam", "--safety")
+"""Aliases of bool fields that take no value (store_true: on); ``--tf32`` takes on|off."""
 PRESETS = {
     "cpu": {"train": {"num_envs": 16, "log_every": 5},
             "sac": {"batch_size": 256},
@@ -67,70 +75,23 @@ progress line every 5 iterations); the YAML and flags still override them."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = ArgumentParser(prog=PROG, description=__doc__.split("\n")[0] + " Symmetry-aware "
-                       "SAC with object-centric relabelling (Li et al., ICRA 2023).")
-    p.add_argument("--preset", choices=sorted(PRESETS), help="cpu: 16 worlds, batch 256, networks of width 64 with 2 "
-                   "blocks, a progress line every 5 iterations (under the YAML and flags)")
-    p.add_argument("--verbose", action="store_true", help="show Warp's module-load lines")
-    p.add_argument("--max-nonfinite-streak", type=int, help="stop after this many updates in a row with a non-finite "
-                   "loss, each skipped (default 20; 0: never)")
-    p.add_argument("--env", choices=("sim", "toy"), help="sim: the Newton env (default); toy: bimanual_newton.toy")
-    p.add_argument("--num-envs", type=int, help="parallel worlds (default 1024)")
-    p.add_argument("--device", help="cpu, cuda, cuda:N (default: CUDA when available)")
-    p.add_argument("--seed", type=int, help="seeds env episodes, network init and sampling (default 0)")
-    p.add_argument("--max-minutes", type=float, help="training wall-clock limit (0: none)")
-    p.add_argument("--max-iterations", type=int, help="iteration limit, counted over resumes (0: none)")
-    p.add_argument("--log-dir", help=f"metrics.jsonl, TensorBoard scalars, {CHECKPOINT_NAME} and {BEST_NAME} "
-                   "(the best evaluation's; default runs/sac)")
+    """The command line; the config fields given land as ``args.<section>.<field>``
+    (:func:`bimanual_newton.cli.config_values`)."""
+    p = ArgumentParser(prog=PROG, description="Symmetry-aware SAC with object-centric relabelling (Li et al., "
+                       "ICRA 2023): flags and YAML into config dataclasses, then env, agent and runner. Every "
+                       "config field is a flag --SECTION.FIELD, grouped by section below; the short flags are "
+                       "the same flags.",
+                       epilog=f"A run writes metrics.jsonl, TensorBoard scalars, {CHECKPOINT_NAME} and {BEST_NAME} (the "
+                       "best evaluation's) into --log-dir.")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="; ".join(f"{name}: {describe_preset(name)}"
+                   for name in sorted(PRESETS)) + " (under the YAML and flags)")
+    p.add_argument("--config", metavar="YAML", help=f"sections {', '.join([*SECTIONS, *ENV_SECTIONS])}")
     p.add_argument("--resume", metavar="PATH", help="continue from a checkpoint (networks, optimisers, alpha, "
-                   "curriculum, RNG, counters; the replay refills)")
-    p.add_argument("--symmetry", choices=SYMMETRY_MODES, help="default both")
-    p.add_argument("--attention", choices=ATTENTION_MODES, help="auto (default: the softmax by hand up to 8 "
-                   "slots, fused above), sdpa or matmul: how attention is computed (a speed choice, the same function)")
-    p.add_argument("--relabel", choices=RELABEL_MODES, help="default object")
-    p.add_argument("--moved-rule", choices=MOVED_RULES, help="object relabelling keeps hindsight goals of objects that "
-                   "moved from t to t' (window, default) or moved in step t or are at their goal (step)")
-    p.add_argument("--fresh-air-prob", type=float, help="chance a fresh relabelled goal is in the air (default 0)")
+                   "curriculum, RNG, counters; the replay refills); its settings are the defaults")
     p.add_argument("--init-from", metavar="PATH", help="fine-tune: start from a trained checkpoint's networks, "
                    "optimisers and alpha with fresh counters in a log dir of its own (its settings are the defaults)")
-    p.add_argument("--safety", action="store_true", default=None, help="safety-constrained fine-tuning: the safe TCP "
-                   "box and the finger force cost (bimanual_newton.config.SafetyConfig)")
-    p.add_argument("--finger-force-limit", type=float, help="with --safety: upward force on one finger allowed free "
-                   "[N] (default 10)")
-    p.add_argument("--force-penalty", type=float, help="with --safety: reward lost per N over the limit (default 0.02)")
-    p.add_argument("--config", metavar="YAML", help="sections train, sac, network, replay, relabel, env, toy")
-    p.add_argument("--batch-size", type=int, help="SAC batch (default 4096)")
-    p.add_argument("--replay-ratio", type=float, help="draws per collected transition: batch x updates per iteration "
-                   "/ (worlds x steps per iteration); sets the updates per iteration (default 32)")
-    p.add_argument("--updates-per-iteration", type=int, help="gradient updates per env step of all worlds "
-                   "(instead of --replay-ratio)")
-    p.add_argument("--overlap-collection", action="store_true", default=None, help="step the env while the "
-                   "iteration's updates run (CUDA: on a side stream; the updates see the replay before this step)")
-    p.add_argument("--capacity", type=int, help="replay transitions (default 4e6)")
-    p.add_argument("--log-every", type=int, help="iterations between progress lines")
-    p.add_argument("--eval-every", type=int, help="iterations between deterministic evaluation episodes (0: none)")
-    p.add_argument("--eval-objects", type=int, help="evaluate at this many blocks (default: the curriculum's count)")
-    p.add_argument("--eval-gap", type=float, help="evaluate at this table gap [m] (default: the curriculum's)")
-    p.add_argument("--eval-opposite", type=float, help="evaluate at this opposite-goal probability "
-                   "(default: the curriculum's)")
-    p.add_argument("--demos", type=int, metavar="N", help="seed the learner with the scripted expert: N transitions "
-                   "collected in the training env before training (and on resume) into a demo replay (default 0: none)")
-    p.add_argument("--demo-fraction", type=float, metavar="F", help="with --demos: share of every batch from the "
-                   "demo replay (default 0.5)")
-    p.add_argument("--demo-refresh", type=int, metavar="K", help="with --demos: collect them again every K iterations, "
-                   "at the curricula of then (default 0: once)")
-    p.add_argument("--checkpoint-minutes", type=float, help="minutes between checkpoints (default 10)")
-    p.add_argument("--compile", action="store_true", default=None, help="torch.compile the networks")
-    p.add_argument("--compile-mode", choices=COMPILE_MODES, help="torch.compile mode with --compile (default: default)")
-    p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (CUDA)")
-    p.add_argument("--tf32", type=on_off, metavar="on|off", help="TF32 matmuls on CUDA (default on)")
-    p.add_argument("--fused-adam", action="store_true", default=None, help="fused Adam kernels (CUDA)")
-    p.add_argument("--update-mode", choices=UPDATE_MODES, help="auto (default: cuda_graph on one CUDA device, "
-                   "else eager), eager, or cuda_graph: the update replayed from a captured CUDA graph")
-    p.add_argument("--target-entropy", type=float, help="target entropy of the whole 8-dim action (default -8; "
-                   "the reference: ln 8 = 2.0794 with --log-alpha-clamp -20 2)")
-    p.add_argument("--log-alpha-clamp", type=float, nargs=2, metavar=("LOW", "HIGH"), help="clamp log alpha "
-                   "after each alpha step (default: none)")
+    p.add_argument("--verbose", action="store_true", help="show Warp's module-load lines")
+    flags.add_config_flags(p, {**SECTIONS, **ENV_SECTIONS}, ALIASES, SWITCHES)
     return p.parse_args(argv)
 
 
@@ -140,58 +101,33 @@ def build_configs(args: argparse.Namespace, saved: dict | None = None) -> dict:
     data = dict(saved or {})
     if (data.get("train") or {}).get("env") == "toy" and "env" in data:
         data["toy"] = data.pop("env")  # a toy run keeps its ToyConfig as configs["env"]
+    given = flags.config_values(args)
     for layer in (PRESETS.get(getattr(args, "preset", None)) or {}, read_yaml(args.config) if args.config else {}):
-        data = merge(data, layer)
-    flags = {section: flag_values(args, fields) for section, fields in FLAGS.items()}
-    if flags["sac"]["log_alpha_clamp"] is not None:
-        flags["sac"]["log_alpha_clamp"] = tuple(flags["sac"]["log_alpha_clamp"])
+        data = flags.merge(data, layer)
+    for section, cls in SECTIONS.items():
+        check_types(cls, data.get(section) or {}, section)  # the YAML's kinds; the flags' are typed by argparse
+    data = flags.merge(data, given)
     configs = {}
     for name, cls in SECTIONS.items():
         values = {k: v for k, v in (data.get(name) or {}).items() if not saved or k in known_fields(cls)}
-        check_types(cls, values, name)
-        values.update({k: v for k, v in flags.get(name, {}).items() if v is not None})
         configs[name] = config_from_dict(cls, values, cls.__name__)
-    given = {key for key in ("replay_ratio", "updates_per_iteration")
-             if key in {**(data.get("train") or {}), **{k: v for k, v in flags["train"].items() if v is not None}}}
-    if len(given) == 2 and configs["train"].updates_per_iteration:  # 0: from the ratio
+    both = {"replay_ratio", "updates_per_iteration"} <= set(data.get("train") or {})
+    if both and configs["train"].updates_per_iteration:  # 0: from the ratio
         check_update_budget(configs["train"], configs["sac"].batch_size)
     check_capacity(configs["train"], configs["replay"])
-    seed = configs["train"].seed
-    safety = {k: v for k, v in flag_values(args, SAFETY_FLAGS).items() if v is not None}
-    if safety and configs["train"].env != "sim":
-        given = ", ".join(SAFETY_FLAGS[k] for k in safety)
-        raise ValueError(f"{given}: the safety constraints are the sim env's (--env sim), not --env {configs['train'].env}")
-    if configs["train"].env == "sim":
-        env = dict(data.get("env") or {})
-        if safety:
-            env["safety"] = {**(env.get("safety") or {}), **safety}
-        configs["env"] = EnvConfig.from_dict({"seed": seed, **env})
-    else:
-        from bimanual_newton.toy import ToyConfig
-
-        configs["env"] = config_from_dict(ToyConfig, {"seed": seed, **(data.get("toy") or {})}, "ToyConfig")
+    seed, kind = configs["train"].seed, configs["train"].env
+    section, unused = ("env", "toy") if kind == "sim" else ("toy", "env")
+    if given.get(unused):
+        typed = [flag for dest, flag in flags.typed_flags(args).items() if dest.startswith(unused + flags.SECTION_SEP)]
+        raise ValueError(f"{', '.join(typed)}: {ENV_SECTIONS[unused].__name__} settings, for the "
+                         f"{'sim' if unused == 'env' else 'toy'} env, not --env {kind}")
+    try:
+        configs["env"] = config_from_dict(ENV_SECTIONS[section], {"seed": seed, **(data.get(section) or {})},
+                                          ENV_SECTIONS[section].__name__)
+    except (ValueError, TypeError) as e:  # a field of a class both env configs hold names this env's flag
+        raise type(e)(with_flag(str(e), args, env=section)) from None
     check_partner_hiding(configs)
     return configs
-
-
-def on_off(text: str) -> bool:
-    """argparse type of an on|off flag."""
-    if text not in ("on", "off"):
-        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
-    return text == "on"
-
-
-def flag_values(args: argparse.Namespace, fields: dict[str, str]) -> dict:
-    """{config field: the value of its flag (None: not given)} for ``fields`` (field -> flag)."""
-    return {field: getattr(args, flag[2:].replace("-", "_"), None) for field, flag in fields.items()}
-
-
-def merge(base: dict, layer: dict) -> dict:
-    """``base`` with ``layer``'s values on top, nested mappings merged key by key."""
-    out = dict(base)
-    for key, value in layer.items():
-        out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
 
 
 def read_yaml(path: str) -> dict:
@@ -207,9 +143,9 @@ def read_yaml(path: str) -> dict:
         raise ValueError(f"--config {path} is not readable YAML: {e}") from None
     if not isinstance(data, dict):
         raise ValueError(f"--config {path} must be a mapping of sections, got {type(data).__name__}")
-    unknown = sorted(set(data) - set(SECTIONS) - {"env", "toy"})
+    unknown = sorted(set(data) - set(SECTIONS) - set(ENV_SECTIONS))
     if unknown:
-        raise ValueError(f"unknown config sections {unknown}; known: {sorted(SECTIONS) + ['env', 'toy']}")
+        raise ValueError(f"unknown config sections {unknown}; known: {sorted(SECTIONS) + sorted(ENV_SECTIONS)}")
     return data
 
 
@@ -233,7 +169,20 @@ def check_types(cls, values: dict, section: str):
         else:
             continue
         if not ok:
-            raise TypeError(f"{cls.__name__}.{name} ({section}.{name}) must be a {type(default).__name__}, got {value!r}")
+            raise TypeError(f"{cls.__name__}.{name} ({section}.{name}) must be a {type(default).__name__}, "
+                            f"got {value!r}")
+
+
+def with_flag(message: str, args: argparse.Namespace | None = None, env: str = "sim") -> str:
+    """Prefix a config error with the flag of the field it names (``TrainConfig.num_envs`` ->
+    ``--num-envs``): the spelling typed, else the short alias, else ``--<section>.<field>``; a class
+    both env configs hold (``TaskConfig``) names ``env``'s (``"sim"``/``"env"`` or ``"toy"``)."""
+    if message.startswith("--"):
+        return message  # named already
+    envs = ["toy", "env"] if env == "toy" else ["env", "toy"]
+    names = flags.field_names({**SECTIONS, **{name: ENV_SECTIONS[name] for name in envs}})
+    named = {dest: flag for flag, dest in ALIASES.items()}
+    return flags.with_flag(message, names, {**named, **(flags.typed_flags(args) if args is not None else {})})
 
 
 def check_partner_hiding(configs: dict):
@@ -253,15 +202,6 @@ def check_capacity(train: TrainConfig, replay: ReplayConfig):
     if replay.capacity < transitions:
         raise ValueError(f"ReplayConfig.capacity must be >= {transitions} (one iteration: num_envs {train.num_envs} x "
                          f"steps_per_iteration {train.steps_per_iteration}), got {replay.capacity}")
-
-
-def with_flag(message: str) -> str:
-    """Prefix a config error with the flag of the field it names (``TrainConfig.num_envs`` -> ``--num-envs``)."""
-    for section, fields in FLAGS.items():
-        for field, flag in fields.items():
-            if f"{SECTIONS[section].__name__}.{field} " in message:
-                return f"{flag}: {message}"
-    return message
 
 
 def check_update_budget(train: TrainConfig, batch_size: int):
@@ -320,18 +260,19 @@ def main(argv=None):
             saved = read_checkpoint(start) if start else None
             configs = build_configs(args, saved_defaults(saved) if saved else None)
             if args.init_from:
-                configs["train"] = fine_tuning_log_dir(args.init_from, configs["train"], args.log_dir is not None)
+                configs["train"] = fine_tuning_log_dir(args.init_from, configs["train"],
+                                                       "log_dir" in flags.config_values(args, "train"))
             check_device(configs["train"].device)
             if saved:
                 check_resumable(start, saved, configs)  # before the env is built
         except (ValueError, TypeError) as e:
-            raise type(e)(with_flag(str(e))) from None
+            raise type(e)(with_flag(str(e), args)) from None
     distributed, device = init_distributed(configs["train"].device)
     with one_line_errors(PROG):
         try:
             check_one_process(configs["sac"], distributed.active)
         except ValueError as e:
-            raise ValueError(with_flag(str(e))) from None
+            raise ValueError(with_flag(str(e), args)) from None
     if device is not None:
         configs["train"] = dataclasses.replace(configs["train"], device=device)
     try:

@@ -39,6 +39,7 @@ import torch
 from bimanual_newton import EnvConfig, make_env
 from bimanual_newton.cli import ArgumentParser, one_line_errors
 from bimanual_newton.cli import add_common_args, add_scene_args, add_sim_args, configure_warp, scene_config, sim_config
+from bimanual_newton import config as env_config  # defaults read as env_config.X (tests patch EnvConfig)
 from scenes.scene import SceneConfig
 
 from .checkpoint import load_checkpoint_file, upgrade_configs
@@ -140,8 +141,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--num-envs", type=int, default=64, help="worlds (one episode each per round)")
     parser.add_argument("--episodes", type=int, default=64, help="episodes per (blocks, handovers) stratum")
     parser.add_argument("--objects", default="1,2,4,8", help="comma-separated block counts")
-    parser.add_argument("--gap", type=float, default=0.30, help="table gap [m]")
-    parser.add_argument("--seed", type=int, default=0, help="EnvConfig.seed of the evaluation episodes")
+    gap = env_config.CurriculumConfig.gap_final  # the widest gap trained
+    parser.add_argument("--gap", type=float, default=gap,
+                        help=f"table gap [m] (default {gap:g}: CurriculumConfig.gap_final)")
+    parser.add_argument("--seed", type=int, default=env_config.EnvConfig.seed,
+                        help="EnvConfig.seed of the evaluation episodes")
     parser.add_argument("--max-minutes", type=float, default=0.0,
                         help="per policy: start no round after this (0: none); short strata keep what they have")
     parser.add_argument("--check-every", type=int, default=16, help="steps between 'all worlds finished?' reads")
@@ -226,7 +230,9 @@ def main(argv: list[str] | None = None, on_round: Callable | None = None) -> Rep
               + "".join(notes))
     out = Path(args.out)
     written += write_tables(out, summaries, args.objects, paper, header)
-    write_json(out / "results.json", counts, summaries, {**{k: v for k, v in vars(args).items()}, "device_name": device_name})
+    settings = {k: v for k, v in vars(args).items() if "." not in k and k != "flags_typed"}
+    settings.update(sim=dataclasses.asdict(sim_config(args)), scene=dataclasses.asdict(scene_config(args)))
+    write_json(out / "results.json", counts, summaries, {**settings, "device_name": device_name})
     written.append(out / "results.json")
     written += plot_tables(out, summaries, args.objects, paper)
     print((out / "table2.md").read_text())

@@ -20,9 +20,11 @@ Run::
     python -m train.ppo --resume runs/ppo/checkpoint.pt --max-iterations 2000
     python -c "from train.ppo import load_ppo_policy; p = load_ppo_policy('runs/ppo/checkpoint.pt', 'cuda')"
 
-A YAML ``--config`` has optional sections ``train``, ``ppo``, ``network``, ``shaping`` and ``env``
-(:class:`bimanual_newton.EnvConfig`); flags override it. A bad value prints one line naming the
-field, the value and the allowed range, and exits with status 2.
+Every config field is a flag ``--<section>.<field>`` (``--ppo.learning-rate``, ``--env.task.steps-per-object``;
+generated from the dataclasses, ``--help`` lists them by section); :data:`ALIASES` are the short
+spellings. A YAML ``--config`` has optional sections ``train``, ``ppo``, ``network``, ``shaping`` and
+``env`` (:class:`bimanual_newton.EnvConfig`); flags override it. A bad value prints one line naming
+the flag, the field, the value and the allowed range, and exits with status 2.
 """
 
 from __future__ import annotations
@@ -31,7 +33,6 @@ import argparse
 import dataclasses
 import os
 import signal
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +43,9 @@ from rsl_rl.models import MLPModel
 from rsl_rl.runners import OnPolicyRunner
 from tensordict import TensorDict
 
+from bimanual_newton.cli import ArgumentParser, add_config_flags, config_values, field_names, merge, one_line_errors
+from bimanual_newton.cli import typed_flags
+from bimanual_newton.cli import with_flag as cli_with_flag
 from bimanual_newton.config import EnvConfig, config_from_dict
 from bimanual_newton.config import _check_range as _check  # the project's range check and message
 from bimanual_newton.env import Observation
@@ -51,7 +55,10 @@ from bimanual_newton.vecenv import OBS_GROUPS
 from .checkpoint import load_checkpoint_file
 from .metrics import MetricsWriter, success_scalars
 from .ppo_env import PPOVecEnv, ShapingConfig
+from .runner import TrainConfig
+from .sac import SACConfig
 
+PROG = "python -m train.ppo"
 ALGORITHM = "ppo"
 """The checkpoint's ``"algorithm"`` key (train.sac's checkpoints have none)."""
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -63,20 +70,23 @@ class PPOTrainConfig:
     """The run: scale, limits, logging."""
 
     num_envs: int = 4096
-    device: str | None = None
-    """cpu, cuda, cuda:N; None: CUDA when available."""
-    seed: int = 0
+    """Parallel worlds."""
+    device: str | None = TrainConfig.device
+    """cpu, cuda, cuda:N; None: CUDA when available (as train.sac's ``TrainConfig.device``)."""
+    seed: int = TrainConfig.seed
     """Seeds the env's episodes and torch (network init, action sampling)."""
-    max_minutes: float = 0.0
+    max_minutes: float = TrainConfig.max_minutes
     """Stop after this much training wall-clock, counted over resumes (0: no limit)."""
-    max_iterations: int = 0
+    max_iterations: int = TrainConfig.max_iterations
     """Stop at this iteration count, counted over resumes (0: no limit)."""
     log_dir: str = "runs/ppo"
+    """metrics.jsonl, TensorBoard scalars and ``checkpoint.pt``."""
     num_steps_per_env: int = 24
     """Env steps of every world per PPO iteration (rsl-rl's rollout length)."""
     log_every: int = 10
     """Iterations between host reads: progress line, metrics.jsonl."""
-    checkpoint_minutes: float = 10.0
+    checkpoint_minutes: float = TrainConfig.checkpoint_minutes
+    """Minutes between checkpoints (as train.sac's)."""
     random_start: bool = True
     """Start a fresh run's worlds at random episode steps (rsl-rl's ``init_at_random_ep_len``), so
     episodes do not all end together; the cut episodes stay out of the success statistics."""
@@ -91,12 +101,13 @@ class PPOTrainConfig:
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """rsl-rl PPO's hyperparameters (its ``algorithm`` section; defaults: rsl-rl's, gamma as train.sac)."""
+    """rsl-rl PPO's hyperparameters (its ``algorithm`` section; defaults: rsl-rl's, gamma train.sac's)."""
 
     num_learning_epochs: int = 5
     num_mini_batches: int = 4
     clip_param: float = 0.2
-    gamma: float = 0.98
+    gamma: float = SACConfig.gamma
+    """Discount per env step: train.sac's (``SACConfig.gamma``), so the two compare on one objective."""
     lam: float = 0.95
     value_loss_coef: float = 1.0
     entropy_coef: float = 0.005
@@ -338,21 +349,23 @@ def ppo_policy_from_state(state: dict, device: str | torch.device = "cpu",
 
 
 # --- command line ------------------------------------------------------------------------
+ALIASES = {  # short flag: the field it sets (the same flag as --<section>.<field>)
+    "--num-envs": "train.num_envs", "--device": "train.device", "--seed": "train.seed",
+    "--max-minutes": "train.max_minutes", "--max-iterations": "train.max_iterations", "--log-dir": "train.log_dir",
+    "--steps-per-env": "train.num_steps_per_env", "--log-every": "train.log_every",
+    "--checkpoint-minutes": "train.checkpoint_minutes", "--shaping": "shaping.enabled",
+}
+SWITCHES = ("--shaping",)
+"""Aliases of bool fields that take no value (store_true: on)."""
+
+
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m train.ppo", description=__doc__.split("\n")[0])
-    p.add_argument("--num-envs", type=int, help="parallel worlds (default 4096)")
-    p.add_argument("--device", help="cpu, cuda, cuda:N (default: CUDA when available)")
-    p.add_argument("--seed", type=int, help="seeds env episodes, network init and action sampling (default 0)")
-    p.add_argument("--max-minutes", type=float, help="training wall-clock limit, over resumes (0: none)")
-    p.add_argument("--max-iterations", type=int, help="iteration limit, over resumes (0: none)")
-    p.add_argument("--log-dir", help=f"metrics.jsonl, TensorBoard scalars and {CHECKPOINT_NAME} (default runs/ppo)")
+    """Every config field as ``--<section>.<field>`` (:func:`bimanual_newton.cli.add_config_flags`),
+    the :data:`ALIASES`, ``--resume`` and ``--config``."""
+    p = ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
     p.add_argument("--resume", metavar="PATH", help="continue from a train.ppo checkpoint")
-    p.add_argument("--config", metavar="YAML", help="sections train, ppo, network, shaping, env")
-    p.add_argument("--steps-per-env", type=int, help="env steps of every world per iteration (default 24)")
-    p.add_argument("--log-every", type=int, help="iterations between progress lines (default 10)")
-    p.add_argument("--checkpoint-minutes", type=float, help="minutes between checkpoints (default 10)")
-    p.add_argument("--shaping", action="store_true", default=None, help="add the dense shaping of train.ppo_env "
-                   "(negative hand-block and block-goal distances) to the sparse reward")
+    p.add_argument("--config", metavar="YAML", help=f"sections {', '.join([*SECTIONS, 'env'])}")
+    add_config_flags(p, {**SECTIONS, "env": EnvConfig}, ALIASES, SWITCHES)
     return p.parse_args(argv)
 
 
@@ -367,30 +380,26 @@ def build_configs(args: argparse.Namespace) -> dict:
         unknown = sorted(set(data) - set(SECTIONS) - {"env"})
         if unknown:
             raise ValueError(f"unknown config sections {unknown}; known: {sorted(SECTIONS) + ['env']}")
-    flags = {
-        "train": {"num_envs": args.num_envs, "device": args.device, "seed": args.seed, "max_minutes": args.max_minutes,
-                  "max_iterations": args.max_iterations, "log_dir": args.log_dir,
-                  "num_steps_per_env": args.steps_per_env, "log_every": args.log_every,
-                  "checkpoint_minutes": args.checkpoint_minutes},
-        "shaping": {"enabled": args.shaping},
-    }
-    configs = {}
-    for name, cls in SECTIONS.items():
-        values = dict(data.get(name) or {})
-        values.update({k: v for k, v in flags.get(name, {}).items() if v is not None})
-        configs[name] = config_from_dict(cls, values, cls.__name__)
+    data = merge(data, config_values(args))
+    configs = {name: config_from_dict(cls, data.get(name) or {}, cls.__name__) for name, cls in SECTIONS.items()}
     configs["env"] = EnvConfig.from_dict({"seed": configs["train"].seed, **(data.get("env") or {})})
     return configs
 
 
+def with_flag(message: str, args: argparse.Namespace) -> str:
+    """A config error prefixed with the flag of the field it names (the one typed, else the alias)."""
+    flags = {dest: flag for flag, dest in ALIASES.items()} | typed_flags(args)
+    return cli_with_flag(message, field_names({**SECTIONS, "env": EnvConfig}), flags)
+
+
 def main(argv=None) -> PPOTrainer:
     args = parse_args(argv)
-    try:
-        configs = build_configs(args)
-        resume = read_ppo_checkpoint(args.resume) if args.resume else None  # before the env is built
-    except (ValueError, TypeError) as e:
-        print(f"python -m train.ppo: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    with one_line_errors(PROG):
+        try:
+            configs = build_configs(args)
+            resume = read_ppo_checkpoint(args.resume) if args.resume else None  # before the env is built
+        except (ValueError, TypeError) as e:
+            raise type(e)(with_flag(str(e), args)) from None
     trainer = PPOTrainer(configs)
     if args.resume:
         trainer.load(args.resume, resume)
