@@ -342,6 +342,7 @@ def test_cli_bad_checkpoints_one_line_exit_2(tmp_path, capsys, name, fragment):
     assert str(tmp_path / name) in err and fragment in err, err
 
 
+@pytest.mark.slow
 def test_cli_exit_status_in_a_real_process(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tools.export_policy", str(tmp_path / "missing.pt"), "--format",
                              "onnx", "--out", str(tmp_path / "x.onnx")], cwd=REPO, capture_output=True, text=True)

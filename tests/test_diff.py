@@ -27,6 +27,7 @@ def rollout_2() -> DiffRollout:
     return r
 
 
+@pytest.mark.slow
 def test_rollout_gradcheck_actions(rollout_2):
     """The physics and our kernels are float32, so gradcheck runs in float64 around a float32 function:
     eps 3e-3 (action units; the rollout is smooth over it: no clamp, joint limit or step cap is
@@ -70,6 +71,7 @@ def test_rollout_is_zero_copy(rollout_2):
     assert actions.grad.abs().max() > 0.0
 
 
+@pytest.mark.slow
 def test_reach_example_lowers_its_loss_tenfold():
     from tools.example_gradient_reach import optimise, reach_goals
 

@@ -67,14 +67,17 @@ def _check_solved(env, handovers: int):
     assert [e.expert_handovers for e in episodes] == [handovers] * NUM_WORLDS
 
 
+@pytest.mark.slow
 def test_expert_solves_one_block_local(local_env):
     _check_solved(local_env, handovers=0)
 
 
+@pytest.mark.slow
 def test_expert_solves_one_block_handover(handover_env):
     _check_solved(handover_env, handovers=1)
 
 
+@pytest.mark.slow
 def test_expert_solves_one_block_handover_with_the_ramp_arm_drive():
     _check_solved(_env("handover", arm_drive="ramp"), handovers=1)
 

@@ -289,6 +289,7 @@ sys.exit(1 if failures else 0)
 """
 
 
+@pytest.mark.slow
 def test_every_module_imports_on_its_own():
     """Each module is imported first in a process that has loaded none of the project's modules
     (forked from one that holds only the third-party libraries, so the check stays fast)."""

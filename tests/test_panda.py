@@ -117,6 +117,7 @@ def test_joint_limits_enforced(one_world_sim):
     assert np.isfinite(q).all()
 
 
+@pytest.mark.slow
 def test_grasp_lift_and_hold_block():
     """Close the gripper on a block, lift 10 cm, hold 2 s: the block rises with the hand and stays."""
     sim = Simulation(build_scene(1, device="cpu"))

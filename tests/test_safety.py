@@ -181,6 +181,7 @@ def sim_argv(tmp_path, *flags):
     return ["--env", "sim", "--device", "cpu", "--num-envs", "2", "--config", str(yaml), *flags]
 
 
+@pytest.mark.slow
 def test_fine_tuning_starts_from_a_trained_checkpoint_with_the_constraints_and_resumes(tmp_path, capsys):
     import json
 

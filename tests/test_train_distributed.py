@@ -27,6 +27,7 @@ def two_ranks(tmp_path_factory):
     return out, [torch.load(out / f"rank{r}.pt", weights_only=False) for r in range(2)]
 
 
+@pytest.mark.slow  # two spawned ranks (the module's fixture)
 def test_ranks_see_different_worlds_but_keep_identical_networks(two_ranks):
     _, (r0, r1) = two_ranks
     assert not torch.equal(r0["first_obs"], r1["first_obs"])  # episodes seeded per rank
@@ -35,6 +36,7 @@ def test_ranks_see_different_worlds_but_keep_identical_networks(two_ranks):
     assert torch.equal(r0["params"], r1["params"])
 
 
+@pytest.mark.slow  # two spawned ranks (the module's fixture)
 def test_success_and_curriculum_statistics_are_summed_over_ranks(two_ranks):
     _, (r0, r1) = two_ranks
     for r in (r0, r1):
@@ -46,6 +48,7 @@ def test_success_and_curriculum_statistics_are_summed_over_ranks(two_ranks):
         assert r["curriculum_added"].sum() == 14.0
 
 
+@pytest.mark.slow  # two spawned ranks (the module's fixture)
 def test_only_rank_0_writes_logs_and_checkpoints(two_ranks):
     out, _ = two_ranks
     written = sorted(p.name for p in (out / "log0").iterdir())
@@ -53,6 +56,7 @@ def test_only_rank_0_writes_logs_and_checkpoints(two_ranks):
     assert not (out / "log1").exists()
 
 
+@pytest.mark.slow  # two spawned ranks (the module's fixture)
 def test_a_two_rank_checkpoint_resumes_in_one_process(two_ranks, tmp_path):
     out, (r0, _) = two_ranks
     runner = tiny_toy_runner(tmp_path / "resumed", ITERATIONS + 2)

@@ -131,6 +131,7 @@ LEARNING_ITERATIONS = 2400
 budget, not a clock, so a slower machine runs the same training."""
 
 
+@pytest.mark.slow
 def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
     """1 block, handover goals in 0.8 of the episodes: object relabelling and none train side by
     side (one core each) for the same iterations; the best evaluation's policy of each then runs on
