@@ -206,8 +206,8 @@ def tool_config(args: argparse.Namespace, section: str, cls, aliases: dict[str, 
     try:
         return config_from_dict(cls, config_values(args, section), cls.__name__)
     except (ValueError, TypeError) as e:
-        flags = {dest: flag for flag, dest in (aliases or {}).items()} | typed_flags(args)
-        raise usage_error(with_flag(str(e), field_names({section: cls}), flags)) from None
+        flags = {dest: flag for flag, dest in (aliases or {}).items()}
+        raise usage_error(with_flag(str(e), field_names({section: cls}), flags, typed_flags(args))) from None
 
 
 def world_counts(text: str) -> list[int]:
@@ -482,10 +482,18 @@ def field_names(sections: dict[str, type]) -> dict[str, str]:
     return names
 
 
-def with_flag(message: str, names: dict[str, str], flags: dict[str, str]) -> str:
+def with_flag(message: str, names: dict[str, str], flags: dict[str, str], typed: dict[str, str] | None = None) -> str:
     """``message`` prefixed with the flag of the field it names (``TrainConfig.num_envs ...`` ->
     ``--num-envs: TrainConfig.num_envs ...``); ``names``: :func:`field_names`, ``flags``: dest -> flag
-    (:func:`add_config_flags`' result, updated with :func:`typed_flags`; absent: the field flag)."""
+    (the short aliases; absent: the field flag). A check naming several fields of one class names the
+    one the user typed (``typed``: :func:`typed_flags`); a message that starts with a flag is kept."""
+    if message.startswith("--"):
+        return message
+    owners = {dest: name.split(".")[0] for name, dest in names.items()}
+    for dest, flag in (typed or {}).items():
+        field = dest.rsplit(SECTION_SEP, 1)[-1]
+        if f"{owners.get(dest)}." in message and re.search(rf"\b{field}\b", message):
+            return f"{flag}: {message}"
     for name, dest in names.items():
         if f"{name} " in message:
             return f"{flags.get(dest) or field_flag(dest)}: {message}"

@@ -113,6 +113,11 @@ TOOL_CASES = {  # id: (module, argv, fragments)
     "bench_sim_steps": ("bench_sim", ["--device", "cpu", "--steps", "0"], ["--steps", ">= 1", "got 0"]),
     "bench_sim_worlds": ("bench_sim", ["--device", "cpu", "--num-envs", "0,4"], ["--num-envs", ">= 1", "'0,4'"]),
     "bench_env_objects": ("bench_env", ["--device", "cpu", "--objects", "0"], ["--objects", "[1, 8]", "got 0"]),
+    "bench_sim_field_flag": ("bench_sim", ["--device", "cpu", "--sim.substeps", "3"], ["--sim.substeps: ", "even", "3"]),
+    "demo_scene_field_flag": ("demo", ["--device", "cpu", "--scene.max-objects", "0"],
+                              ["--scene.max-objects: SceneConfig.max_objects", "[1, 16]", "got 0"]),
+    "bench_env_safety_field": ("bench_env", ["--device", "cpu", "--safety.force-penalty", "-1"],
+                               ["--safety.force-penalty: SafetyConfig.force_penalty", "-1.0"]),
 }
 
 
@@ -123,6 +128,25 @@ def test_tool_bad_input_is_one_line_and_exit_2(case, capsys):
     module, argv, fragments = TOOL_CASES[case]
     line = one_line_exit(capsys, importlib.import_module(f"tools.{module}").main, argv)
     assert ": error: " in line
+    for fragment in fragments:
+        assert fragment in line, f"{fragment!r} not in {line!r}"
+
+
+PPO_CASES = {  # id: (argv, fragments)
+    "num_envs": (["--num-envs", "0"], ["--num-envs: PPOTrainConfig.num_envs", "got 0"]),
+    "learning_rate": (["--ppo.learning-rate", "2"], ["--ppo.learning-rate: PPOConfig.learning_rate", "2.0"]),
+    "schedule": (["--ppo.schedule", "linear"], ["--ppo.schedule", "invalid choice", "'linear'"]),
+    "env_field": (["--env.task.idle-steps", "0"], ["--env.task.idle-steps: TaskConfig", "idle_steps >= 1"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(PPO_CASES))
+def test_train_ppo_bad_input_is_one_line_and_exit_2(case, capsys):
+    from train import ppo
+
+    argv, fragments = PPO_CASES[case]
+    line = one_line_exit(capsys, ppo.main, argv)
+    assert line.startswith("python -m train.ppo: error: ")
     for fragment in fragments:
         assert fragment in line, f"{fragment!r} not in {line!r}"
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
-from bimanual_newton.buffers import Observation
-from bimanual_newton.spaces import ACTION_DIM
+from bimanual_newton.contract import Observation
+from scenes.spaces import ACTION_DIM
 from train import ppo
 from train.ppo_env import PPOVecEnv, ShapingConfig, shaping_term
 

@@ -39,7 +39,6 @@ from bimanual_newton.cli import (
     tool_config, world_counts,
 )
 from bimanual_newton.config import SafetyConfig
-from scenes.scene import SceneConfig
 from bimanual_newton.timing import kernel_profile, time_steps
 
 ALIASES = {"--substep-ik": "action.substep_ik", "--safety": "safety.enabled"}

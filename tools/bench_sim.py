@@ -24,9 +24,11 @@ from bimanual_newton.cli import (
     ArgumentParser, check_device, check_timing_args, one_line_errors, add_scene_args, add_sim_args, add_timing_args, append_result, configure_warp, health_fields, health_line, scene_config,
     sim_config, world_counts,
 )
-from bimanual_newton.sim import SimConfig, Simulation, resolve_device
+from bimanual_newton.config import SimConfig
+from bimanual_newton.sim import Simulation, resolve_device
 from bimanual_newton.timing import kernel_profile, time_steps
-from scenes.scene import SceneConfig, build_scene, resting_block_poses
+from scenes.config import SceneConfig
+from scenes.scene import build_scene, resting_block_poses
 
 
 def make_sim(num_worlds: int, objects: int, device: str, sim_cfg: SimConfig, scene_cfg: SceneConfig) -> Simulation:

@@ -38,10 +38,9 @@ from bimanual_newton.cli import (
     ArgumentParser, add_common_args, add_scene_args, add_sim_args, check_device, configure_warp, one_line_errors, scene_config,
     sim_config, usage_error,
 )
-from bimanual_newton.sim import SimConfig
-from kernels.task import END_REASONS
-from scenes.layout import resting_height
-from scenes.scene import SceneConfig
+from bimanual_newton.config import SimConfig
+from scenes.config import SceneConfig
+from scenes.layout import END_REASONS, resting_height
 
 OPPOSITE = {"local": 0.0, "handover": 1.0, "mixed": CurriculumConfig().opposite_initial}
 """Opposite-goal probability of each ``--task``."""

@@ -28,8 +28,8 @@ from torch import nn
 from bimanual_newton.cli import ArgumentParser
 from bimanual_newton.config import ActionConfig, config_from_dict
 from bimanual_newton.deploy import INPUT_NAMES, OUTPUT_NAMES, SPEC_NAME, build_tokens, deploy_spec, load_exported
-from bimanual_newton.sim import SimConfig
-from scenes.scene import SceneConfig
+from bimanual_newton.config import SimConfig
+from scenes.config import SceneConfig
 
 FORMATS = ("torchscript", "onnx")
 OPSET_RANGE = (14, 20)

@@ -10,6 +10,9 @@ scaled ``Cube``, capsules as ``Capsule``). Z up, metres (``metersPerUnit`` 1). W
 not offset: every position in the file is the simulator's true world position, so exported
 worlds lie on top of each other.
 
+Physics and scene settings are the defaults unless ``--sim.<field>`` / ``--scene.<field>`` flags
+(every ``SimConfig`` and ``SceneConfig`` field, ``--help`` lists them) say otherwise.
+
 The writer is ``bimanual_newton.usd`` (:class:`~bimanual_newton.usd.UsdRecorder`), which other
 tools use too.
 
@@ -30,11 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
-from bimanual_newton.cli import ArgumentParser, add_common_args, check_device, configure_warp, one_line_errors, usage_error
-from bimanual_newton.sim import SimConfig, Simulation, resolve_device
+from bimanual_newton.cli import (
+    ArgumentParser, add_common_args, add_scene_args, add_sim_args, check_device, configure_warp, one_line_errors,
+    scene_config, sim_config, usage_error,
+)
+from bimanual_newton.sim import Simulation, resolve_device
 from bimanual_newton.usd import UsdRecorder
 from scenes.layout import resting_height
-from scenes.scene import SceneConfig, build_scene, resting_block_poses
+from scenes.scene import build_scene, resting_block_poses
 
 
 def _parse_worlds(text: str | None, num_worlds: int) -> list[int]:
@@ -58,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=1.0, help="simulated time [s]")
     parser.add_argument("--objects", type=int, default=2, help="blocks in play per world, on the table tops")
     parser.add_argument("--out", required=True, help="output path, .usda (text) or .usd/.usdc (binary)")
+    add_sim_args(parser)
+    add_scene_args(parser)
     args = parser.parse_args(argv)
     configure_warp(args)
     if args.num_envs < 1:
@@ -67,23 +75,22 @@ def main(argv: list[str] | None = None) -> int:
     if Path(args.out).suffix not in (".usda", ".usd", ".usdc"):
         raise usage_error(f"--out must end in .usda, .usd or .usdc, got {args.out}")
     worlds = _parse_worlds(args.worlds, args.num_envs)
-    scene_config = SceneConfig()
-    if not 0 <= args.objects <= scene_config.max_objects:
-        raise usage_error(f"--objects must be in [0, {scene_config.max_objects}], got {args.objects}")
+    scene_cfg, sim_cfg = scene_config(args), sim_config(args)  # defaults unless --scene.* / --sim.* flags
+    if not 0 <= args.objects <= scene_cfg.max_objects:
+        raise usage_error(f"--objects must be in [0, {scene_cfg.max_objects}], got {args.objects}")
     if importlib.util.find_spec("pxr") is None:  # fail before simulating, not after
         raise usage_error("writing USD needs usd-core (the pxr module): pip install usd-core")
     with one_line_errors(parser.prog):
         device = resolve_device(check_device(args.device))
 
     t0 = time.perf_counter()
-    scene = build_scene(args.num_envs, scene_config, device=device)
-    sim_config = SimConfig()
-    sim = Simulation(scene, sim_config)
+    scene = build_scene(args.num_envs, scene_cfg, device=device)
+    sim = Simulation(scene, sim_cfg)
     sim.place_blocks(resting_block_poses(sim.scene.config, args.objects))
-    recorder = UsdRecorder(sim.model, worlds, fps=1.0 / sim_config.control_dt)
+    recorder = UsdRecorder(sim.model, worlds, fps=1.0 / sim_cfg.control_dt)
     recorder.record(sim.state_0)
-    steps = max(1, round(args.seconds / sim_config.control_dt))
-    steps_per_second = max(1, round(1.0 / sim_config.control_dt))
+    steps = max(1, round(args.seconds / sim_cfg.control_dt))
+    steps_per_second = max(1, round(1.0 / sim_cfg.control_dt))
     print(f"{args.num_envs} worlds on {device}, {args.objects} blocks each, {steps} control steps "
           f"(setup {time.perf_counter() - t0:.1f} s)")
     object_body = scene.indices.object_body.numpy()[:, : args.objects]
@@ -94,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         if step % steps_per_second == 0 or step == steps:
             body_q = recorder.frames[-1]
             z = sim.state_0.body_q.numpy()[object_body, 2] if args.objects else np.zeros(1)
-            print(f"t = {step * sim_config.control_dt:5.2f} s  block z [{z.min():.4f}, {z.max():.4f}] m  "
+            print(f"t = {step * sim_cfg.control_dt:5.2f} s  block z [{z.min():.4f}, {z.max():.4f}] m  "
                   f"finite {np.isfinite(body_q).all()}  ({time.perf_counter() - t0:.1f} s wall)")
     sim.check_capacity()
     count = recorder.save(args.out)

@@ -177,12 +177,10 @@ def with_flag(message: str, args: argparse.Namespace | None = None, env: str = "
     """Prefix a config error with the flag of the field it names (``TrainConfig.num_envs`` ->
     ``--num-envs``): the spelling typed, else the short alias, else ``--<section>.<field>``; a class
     both env configs hold (``TaskConfig``) names ``env``'s (``"sim"``/``"env"`` or ``"toy"``)."""
-    if message.startswith("--"):
-        return message  # named already
     envs = ["toy", "env"] if env == "toy" else ["env", "toy"]
     names = flags.field_names({**SECTIONS, **{name: ENV_SECTIONS[name] for name in envs}})
     named = {dest: flag for flag, dest in ALIASES.items()}
-    return flags.with_flag(message, names, {**named, **(flags.typed_flags(args) if args is not None else {})})
+    return flags.with_flag(message, names, named, flags.typed_flags(args) if args is not None else None)
 
 
 def check_partner_hiding(configs: dict):
@@ -381,7 +379,7 @@ def describe_preset(name: str) -> str:
 
 def random_batch(rows: int, max_objects: int, device) -> Batch:
     """A batch of random transitions (for timing only)."""
-    from bimanual_newton import spaces
+    from scenes import spaces
 
     z = lambda *shape: torch.zeros(*shape, device=device)  # noqa: E731
     tokens = torch.randn(2, rows, max_objects, spaces.TOKEN_DIM, device=device)

@@ -40,7 +40,7 @@ from bimanual_newton import EnvConfig, make_env
 from bimanual_newton.cli import ArgumentParser, one_line_errors
 from bimanual_newton.cli import add_common_args, add_scene_args, add_sim_args, configure_warp, scene_config, sim_config
 from bimanual_newton import config as env_config  # defaults read as env_config.X (tests patch EnvConfig)
-from scenes.scene import SceneConfig
+from scenes.config import SceneConfig
 
 from .checkpoint import load_checkpoint_file, upgrade_configs
 from .demos import expert_for

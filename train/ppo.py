@@ -48,9 +48,9 @@ from bimanual_newton.cli import typed_flags
 from bimanual_newton.cli import with_flag as cli_with_flag
 from bimanual_newton.config import EnvConfig, config_from_dict
 from bimanual_newton.config import _check_range as _check  # the project's range check and message
-from bimanual_newton.env import Observation
-from bimanual_newton.spaces import ACTION_DIM, policy_dim
+from bimanual_newton.contract import Observation
 from bimanual_newton.vecenv import OBS_GROUPS
+from scenes.spaces import ACTION_DIM, policy_dim
 
 from .checkpoint import load_checkpoint_file
 from .metrics import MetricsWriter, success_scalars
@@ -388,8 +388,8 @@ def build_configs(args: argparse.Namespace) -> dict:
 
 def with_flag(message: str, args: argparse.Namespace) -> str:
     """A config error prefixed with the flag of the field it names (the one typed, else the alias)."""
-    flags = {dest: flag for flag, dest in ALIASES.items()} | typed_flags(args)
-    return cli_with_flag(message, field_names({**SECTIONS, "env": EnvConfig}), flags)
+    flags = {dest: flag for flag, dest in ALIASES.items()}
+    return cli_with_flag(message, field_names({**SECTIONS, "env": EnvConfig}), flags, typed_flags(args))
 
 
 def main(argv=None) -> PPOTrainer:
