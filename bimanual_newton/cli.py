@@ -88,7 +88,8 @@ class ArgumentParser(argparse.ArgumentParser):
                  if not a.option_strings or any(SECTION_SEP not in s for s in a.option_strings)]
         formatter = self._get_formatter()
         formatter.add_usage(None, shown, [], prefix="")
-        self.usage = (formatter.format_help().strip() + " [--SECTION.FIELD VALUE ...]").replace("%", "%%")
+        indent = " " * (len(self.prog) + 1)  # argparse's continuation indent of a usage without prefix
+        self.usage = (formatter.format_help().strip() + f"\n{indent}[--SECTION.FIELD VALUE ...]").replace("%", "%%")
         try:
             return format_text()
         finally:

@@ -28,13 +28,14 @@ Means over strata weight each (n, h) by its episode count where the log has it
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 import re
 
 import numpy as np
+
+from bimanual_newton.cli import ArgumentParser
 
 SERIES_NAMES = {"success/all": "training (stochastic policy)", "eval/success": "evaluation (deterministic)",
                 "blocks/rearranged": "blocks rearranged", "success/local": "local only (0 handovers)",
@@ -229,7 +230,7 @@ def plot_runs(log_dirs: list[str], labels: list[str], out: str) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])  # one-line errors, exit 2, like every CLI
     p.add_argument("log_dirs", nargs="+", help="train.sac / train.ppo log dirs (metrics.jsonl or TensorBoard files)")
     p.add_argument("--labels", nargs="+", help="one name per log dir (default: the dir names)")
     p.add_argument("--group", nargs="+", help="one group label per log dir: runs with the same label are seeds, "
