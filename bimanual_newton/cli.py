@@ -373,9 +373,10 @@ class SetField(argparse.Action):
 
 
 def walk_fields(cls, default, prefix: str):
-    """(dest, field, its annotation, its default, owner class) of every leaf field of dataclass
-    ``cls`` under ``prefix`` (nested dataclasses recursively), and (prefix, class, default) of each
-    class, in field order: ``("group", prefix, cls, default)`` then ``("field", ...)`` items."""
+    """The dataclass ``cls`` (its value ``default``) under ``prefix``, then its nested ones: for each
+    class ``("group", prefix, cls, default)``, then ``("field", dest, cls, (name, annotation, default))``
+    per plain field (``dest``: ``<prefix>.<name>``); a nested field's default is the parent
+    default's value (``ToyConfig().task``, not ``TaskConfig()``)."""
     yield "group", prefix, cls, default
     hints = typing.get_type_hints(cls)
     nested = []
@@ -396,24 +397,22 @@ def field_flag(dest: str) -> str:
 
 
 def add_config_flags(parser: argparse.ArgumentParser, sections: dict[str, type], aliases: dict[str, str] | None = None,
-                     switches: tuple[str, ...] = (), defaults: dict[str, object] | None = None) -> dict[str, str]:
+                     switches: tuple[str, ...] = ()):
     """A flag ``--<section>.<field>`` for every field of every section's dataclass (nested ones
     recursively), typed from its annotation, help = its docstring's first sentence and its default
-    (read from ``defaults[section]`` or the class's own), one argument group per dataclass.
+    (read from the dataclass), one argument group per dataclass.
 
     ``aliases`` ({short flag: dest}) are the short spellings users type, sharing the field flag's
     dest, type and help; one in ``switches`` is a store_true flag of its bool field instead (no
     value). Values given land in ``args`` as ``<section>.<field>`` (absent: not given; read them with
-    :func:`config_values`). Returns {dest: the flag errors name (the alias where there is one)}."""
+    :func:`config_values`)."""
     aliases = dict(aliases or {})
     by_dest: dict[str, list[str]] = {}
     for flag, dest in aliases.items():
         by_dest.setdefault(dest, []).append(flag)
-    named = {}
     for section, cls in sections.items():
-        default = (defaults or {}).get(section) or cls()
         groups = {}
-        for item in walk_fields(cls, default, section):
+        for item in walk_fields(cls, cls(), section):
             if item[0] == "group":
                 _, prefix, owner, _ = item
                 doc = plain(first_sentence(inspect.getdoc(owner) or ""))
@@ -435,10 +434,8 @@ def add_config_flags(parser: argparse.ArgumentParser, sections: dict[str, type],
                         raise TypeError(f"switch {flag} needs a bool field, {dest} is {hint!r}")
                     group.add_argument(flag, dest=dest, action=SetField, nargs=0, const=True,
                                        default=argparse.SUPPRESS, help=f"{field_flag(dest)} on")
-            named[dest] = short[0] if short else field_flag(dest)
     if by_dest:
         raise ValueError(f"aliases of no field: {sorted(by_dest)}")
-    return named
 
 
 def config_values(args: argparse.Namespace, section: str | None = None) -> dict:

@@ -70,8 +70,8 @@ PRESETS = {
             "network": {"width": 64, "heads": 4, "layers": 2, "feedforward": 128, "head_hidden": 64},
             "replay": {"capacity": 160_000}},
 }
-"""``--preset``: CPU-sized settings (16 worlds, batch 256, width-64 networks of 2 blocks, a
-progress line every 5 iterations); the YAML and flags still override them."""
+"""``--preset``: CPU-sized settings (``--help`` lists them, :func:`describe_preset`); the YAML and
+flags still override them."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:
