@@ -104,18 +104,27 @@ class PPOConfig:
     """rsl-rl PPO's hyperparameters (its ``algorithm`` section; defaults: rsl-rl's, gamma train.sac's)."""
 
     num_learning_epochs: int = 5
+    """Passes over each iteration's rollout per update."""
     num_mini_batches: int = 4
+    """Mini-batches each pass splits the rollout into."""
     clip_param: float = 0.2
+    """Clip range of the policy probability ratio."""
     gamma: float = SACConfig.gamma
     """Discount per env step: train.sac's (``SACConfig.gamma``), so the two compare on one objective."""
     lam: float = 0.95
+    """GAE lambda."""
     value_loss_coef: float = 1.0
+    """Weight of the value loss."""
     entropy_coef: float = 0.005
+    """Weight of the entropy bonus."""
     learning_rate: float = 1e-3
+    """Adam learning rate (the start value under the adaptive schedule)."""
     max_grad_norm: float = 1.0
+    """Gradient-norm clip."""
     schedule: str = "adaptive"
     """adaptive (learning rate follows desired_kl) or fixed."""
     desired_kl: float = 0.01
+    """KL divergence per update the adaptive schedule aims at."""
 
     def __post_init__(self):
         _check("PPOConfig", "num_learning_epochs", self.num_learning_epochs, 1, 1000)
@@ -135,10 +144,13 @@ class PPONetworkConfig:
     """rsl-rl MLPs of actor and critic."""
 
     hidden_dims: tuple[int, ...] = (256, 256, 128)
+    """Hidden layer widths of the actor and the critic."""
     activation: str = "elu"
+    """Activation of the hidden layers (rsl-rl's names)."""
     init_std: float = 1.0
     """Initial standard deviation of the Gaussian actor (actions are clipped to [-1, 1] by the env)."""
     obs_normalization: bool = True
+    """Normalise observations by running statistics (part of the actor's and the critic's state)."""
 
     def __post_init__(self):
         if not self.hidden_dims or any(not 1 <= d <= 65536 for d in self.hidden_dims):
