@@ -218,9 +218,8 @@ class ToyEnv:
         self.episode_step += 1
         self.episode_length.copy_(self.episode_step)
         self.success_steps = torch.where(success, self.success_steps + 1, torch.zeros_like(self.success_steps))
-        # Still one step later than the env (kernels.task: the steps_after_success-th step in a row): the toy
-        # learning test (tests/test_train_toy.py) fell from 0.96 to 0.24 with the env's rule; aligning them is owed.
-        term = success & (self.success_steps > task.steps_after_success)
+        # As the env (kernels.task): terminated on the steps_after_success-th step in a row at the goals.
+        term = success & (self.success_steps >= task.steps_after_success)
         counted = self.max_objects if task.time_limit_per_slot else self.num_objects  # slots or blocks
         limit = self.episode_step >= task.steps_per_object * counted
         # As the env: truncate once no block moved more than idle_motion for idle_steps steps.

@@ -8,6 +8,8 @@ and the time limit can end an episode. Step numbers below are counted by hand fr
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -89,25 +91,54 @@ def test_time_limit_counts_blocks_or_slots(per_slot, limit):
     assert end_step(reasons, 1, END_TIME_LIMIT) == limit, [r[1] for r in reasons]
 
 
+def toy_end_steps(task: TaskConfig, steps: int) -> list[tuple[bool, bool, float, bool]]:
+    """(terminated, success, reward, final observation at its goals) of world 0 of a 2-block toy env for each
+    of ``steps`` zero-action steps, world 0's goals set onto its blocks (at the goal from step 1); stops
+    after world 0's first end, which must be a success. World 1 (goals 30 cm away) must not end meanwhile."""
+    from bimanual_newton.toy import END_SUCCESS as TOY_SUCCESS
+    from bimanual_newton.toy import ToyConfig, ToyEnv
+
+    task = dataclasses.replace(task, idle_steps=10 ** 6, start_in_hand_prob=0.0)
+    env = ToyEnv(2, "cpu", ToyConfig(num_objects=BLOCKS, task=task, seed=1))
+    env.reset()
+    env.goal[0] = env.block[0]
+    env.goal[1] = env.block[1] + torch.tensor([0.0, 0.3, 0.0])
+    rows = []
+    for _ in range(steps):
+        _, reward, terminated, truncated, info = env.step(torch.zeros(2, 8))
+        final = info["final_observation"]
+        there = bool(((final.achieved_goal[0] - final.desired_goal[0]).norm(dim=-1) <= task.success_distance).all())
+        rows.append((bool(terminated[0]), bool(info["success"][0]), float(reward[0]), there))
+        assert not (terminated[1] or truncated[1] or truncated[0])
+        if terminated[0]:
+            assert int(info["end_reason"][0]) == TOY_SUCCESS == END_SUCCESS
+            break
+    return rows
+
+
+@pytest.mark.parametrize("after, expected", [(5, 5), (3, 3), (1, 1), (0, 1)])
+def test_the_toy_env_ends_success_on_the_env_step(after, expected):
+    """The toy's success end is the env's: held at its goals from step 1, terminated on the
+    steps_after_success-th step in a row, the step ``kernels.task.evaluate_task`` ends it on (counted
+    above: 5, 3, 1, 1), with end reason success; each step up to it reports success, reward 0 and a
+    final observation at the goals (no flag set on a step whose reward or observation says not there)."""
+    task = TaskConfig(steps_after_success=after, steps_per_object=100)
+    env_step = end_step(run(task, 8), 0, END_SUCCESS)
+    rows = toy_end_steps(task, 8)
+    assert [t for t, *_ in rows].index(True) + 1 == env_step == expected, rows
+    assert all(success and reward == 0.0 and there for _, success, reward, there in rows), rows
+
+
 @pytest.mark.parametrize("per_slot", [False, True])
 def test_the_toy_env_time_limit_counts_blocks_or_slots(per_slot):
     """``bimanual_newton.toy`` reads the same TaskConfig fields: the time limit counts blocks (25 x 2) or
-    slots (25 x 8). Its success end is still the 6th step in a row (the env's: the 5th; see toy.py)."""
-    from bimanual_newton.toy import END_SUCCESS as TOY_SUCCESS
+    slots (25 x 8)."""
     from bimanual_newton.toy import ToyConfig, ToyEnv
 
     task = TaskConfig(steps_per_object=25, idle_steps=10 ** 6, start_in_hand_prob=0.0, time_limit_per_slot=per_slot)
     env = ToyEnv(2, "cpu", ToyConfig(num_objects=BLOCKS, task=task, seed=1))
     env.reset()
     assert env.max_episode_length == 25 * (K if per_slot else BLOCKS)
-    env.goal[0] = env.block[0]  # world 0 at its goals from step 1
-    ends = []
-    for _ in range(7):
-        env.step(torch.zeros(2, 8))
-        ends.append(bool(env.terminated[0]))
-        if ends[-1]:
-            assert int(env.end_reason[0]) == TOY_SUCCESS
-    assert ends.index(True) + 1 == 6, ends
     # World 1 (far from its goals) one step before 25 x 2: truncated there by blocks, not by slots.
     env.episode_step[1] = 25 * BLOCKS - 1
     env.step(torch.zeros(2, 8))
