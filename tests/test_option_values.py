@@ -1,4 +1,4 @@
-"""Every config option's non-default value runs and does what it says (issue 30 item 4): for the
+"""Every config option's non-default value runs and does what it says: for the
 options of ``SACConfig``, ``RelabelConfig``, ``ActionConfig`` and ``TrainConfig`` that no other
 fast test ran away from its default, a test that sets it and checks the behaviour against numbers
 worked out here by hand (or a property), never against a second call of the same code path.

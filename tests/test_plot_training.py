@@ -75,7 +75,7 @@ def test_training_logs_without_tensorboard(tmp_path, monkeypatch):
     assert read_metrics(str(tmp_path / "run" / "metrics.jsonl"))["loss/critic"][0].tolist() == [16, 32]
 
 
-# --- derived series, seed bands, the figure's panels (issue 22 item 3) -----------------------
+# --- derived series, seed bands, the figure's panels -----------------------
 def write_metrics(log_dir, rows):
     """A fake metrics.jsonl: one JSON line per row (env_steps plus scalars), as the trainers write."""
     import json

@@ -1,4 +1,4 @@
-"""Expert demonstrations (issue 28): what the demo replay holds is what the expert did in the real
+"""Expert demonstrations: what the demo replay holds is what the expert did in the real
 sim, collection moves no curriculum, a batch takes exactly its share of demo rows, each part is
 relabelled from its own replay by the same rule, and a resumed run refills the demos."""
 

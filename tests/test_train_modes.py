@@ -1,4 +1,4 @@
-"""How the learner runs (issue 27 items 4-6): the auto update mode and its fallback, the refusals
+"""How the learner runs: the auto update mode and its fallback, the refusals
 made before any env is built, an overlapped run that resumes, act()'s output owned by the caller,
 and the periodic evaluation at a fixed task while the curricula move."""
 

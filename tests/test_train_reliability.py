@@ -1,4 +1,4 @@
-"""A trainer that survives bad values and long runs (issue 23 items 5-7), on the toy env (CPU):
+"""A trainer that survives bad values and long runs, on the toy env (CPU):
 exact sampling of finite transitions, the non-finite update guard and its stop, SIGTERM and
 resume, what a checkpoint records, what a resume may change, the CPU preset and estimate."""
 
@@ -290,7 +290,7 @@ def test_a_checkpoint_that_used_a_removed_option_is_refused_by_name(tmp_path, ca
     cli.main(toy_argv(tmp_path, "--max-iterations", "1"))
     path = tmp_path / "run" / "checkpoint.pt"
     state = torch.load(path, weights_only=False)
-    state["configs"]["env"]["scene"]["bases_on_tables"] = True  # the geometry before issue 10, removed
+    state["configs"]["env"]["scene"]["bases_on_tables"] = True  # a removed geometry option
     torch.save(state, tmp_path / "old.pt")
     capsys.readouterr()
     with pytest.raises(SystemExit) as exit_info:
