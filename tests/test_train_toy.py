@@ -123,8 +123,8 @@ LEARNING_YAML = (
     "replay: {capacity: 200000}\n"
     "train: {num_envs: 512, warmup_steps: 100, updates_per_iteration: 2, log_every: 100, eval_every: 100}\n"
     "toy: {scene: {max_objects: 1}}\n"
-    # The window moved rule: with the paper's per-step rule (the default) object relabelling reached
-    # only 0.13-0.16 evaluation success at 2400 iterations vs 0.91-0.93 with this one.
+    # The window moved rule (the default, written out): with the paper's per-step rule object relabelling
+    # reached only 0.13-0.16 evaluation success at 2400 iterations vs 0.91-0.93 with this one.
     "relabel: {moved_rule: window}\n")
 LEARNING_ITERATIONS = 2400
 """About 3 minutes of training per run on one core of the 2-core dev box (RESULTS.md); an iteration
