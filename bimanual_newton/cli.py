@@ -75,6 +75,13 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message: str):
         raise usage_error(message, self.prog)
 
+    def _get_option_tuples(self, option_string: str):
+        """An abbreviation that fits a short flag and generated ``--<section>.<field>`` flags means the
+        short flag, as before the generated flags existed (``--rep 16``: ``--replay-ratio``)."""
+        found = super()._get_option_tuples(option_string)
+        short = [t for t in found if SECTION_SEP not in t[1]]
+        return short if short and len(found) > 1 else found
+
     def format_usage(self) -> str:
         return self._with_short_usage(super().format_usage)
 

@@ -74,6 +74,9 @@ CASES = {  # id: (argv, {"section.field": value} by hand; every other field at i
                     "env.grasp_box": (0.1, 0.05, 0.05)}),
     "alias_then_field_flag": (["--num-envs", "8", "--train.num-envs", "16", "--bf16", "--sac.bf16", "off"],
                               {"train.num_envs": 16, "sac.bf16": False}),
+    "abbreviations": (["--rep", "16", "--rel", "future", "--sa", "--en", "sim"],  # argparse's prefixes, as before
+                      {"train.replay_ratio": 16.0, "relabel.mode": "future", "env.safety.enabled": True,
+                       "env.action.workspace_y": (-0.18, 0.18), "env.action.workspace_z": (0.02, 0.25)}),
     "none_and_true_false": (["--train.device", "none", "--sac.tf32", "false", "--sac.fused-adam", "true"],
                             {"sac.tf32": False, "sac.fused_adam": True}),
 }
