@@ -79,7 +79,7 @@ def test_the_help_names_the_default_moved_rule(capsys):
     with pytest.raises(SystemExit):
         cli.parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert f"({RelabelConfig().moved_rule}, default)" in text
+    assert f"(default {RelabelConfig().moved_rule})" in text
 
 
 def test_act_returns_a_tensor_of_its_own():
