@@ -476,11 +476,13 @@ class EnvConfig:
             return cls.from_dict(yaml.safe_load(f) or {})
 
 
-def config_from_dict(cls, data: dict[str, Any], where: str | None = None):
+def config_from_dict(cls, data: dict[str, Any], where: str | None = None, base=None):
     """A config dataclass ``cls`` from nested plain data (YAML), rejecting unknown keys by name.
 
-    Nested dataclass fields are built recursively, lists become tuples where the default is one;
-    ``where`` names the config in error messages (default: the class name)."""
+    Nested dataclass fields are built recursively on top of the enclosing default's value (a toy's
+    ``task: {steps_per_object: 30}`` keeps the toy's other task settings, not ``TaskConfig()``'s);
+    lists become tuples where the default is one; ``where`` names the config in error messages
+    (default: the class name); ``base``: the instance the given keys replace fields of (default: ``cls()``)."""
     where = where or cls.__name__
     if not isinstance(data, dict):
         raise TypeError(f"{where} must be a mapping, got {type(data).__name__}")
@@ -488,13 +490,14 @@ def config_from_dict(cls, data: dict[str, Any], where: str | None = None):
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ValueError(f"unknown {where} keys {unknown}; known: {sorted(fields)}")
+    defaults = cls() if base is None else base
     kwargs = {}
     for name, value in data.items():
-        default = getattr(cls(), name) if name not in kwargs else None
+        default = getattr(defaults, name)
         if dataclasses.is_dataclass(default):
-            kwargs[name] = config_from_dict(type(default), value, f"{where}.{name}")
+            kwargs[name] = config_from_dict(type(default), value, f"{where}.{name}", base=default)
         elif isinstance(default, tuple):
             kwargs[name] = tuple(value)
         else:
             kwargs[name] = value
-    return cls(**kwargs)
+    return cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig
-from bimanual_newton.config import SimConfig
+from bimanual_newton.config import SimConfig, config_from_dict
 from scenes.config import TABLE_GAP
 
 
@@ -81,3 +81,16 @@ def test_saved_configs_drop_the_removed_sampling_options():
     for name, value in (("table_split", "coin"), ("object_yaw", "noise")):
         with pytest.raises(CheckpointError, match=f"env.task.{name} is '{value}', an option removed"):
             upgrade_configs({"env": {"task": {**task, name: value}}})
+
+
+def test_a_nested_section_keeps_the_enclosing_defaults_other_fields():
+    """YAML ``toy: {task: {steps_per_object: 30}}`` changes that one field of the toy's task: its
+    other settings stay the toy's (idle_steps 10), not ``TaskConfig()``'s (25); the env's nested
+    sections (plain class defaults) read the same either way."""
+    from bimanual_newton.toy import ToyConfig
+
+    toy = config_from_dict(ToyConfig, {"task": {"steps_per_object": 30}, "num_objects": 2})
+    assert (toy.task.steps_per_object, toy.task.idle_steps, toy.num_objects) == (30, ToyConfig().task.idle_steps, 2)
+    assert ToyConfig().task.idle_steps == 10 != TaskConfig().idle_steps
+    env = EnvConfig.from_dict({"task": {"success_distance": 0.04}, "seed": 3})
+    assert env == EnvConfig(task=TaskConfig(success_distance=0.04), seed=3)
