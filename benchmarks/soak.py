@@ -45,7 +45,7 @@ from bimanual_newton.cli import (
     ArgumentParser, add_common_args, add_scene_args, add_sim_args, append_result, check_device, configure_warp,
     health_fields, one_line_errors, scene_config, sim_config, usage_error,
 )
-from bimanual_newton.config import TaskConfig
+from bimanual_newton.config import CurriculumConfig, TaskConfig
 from bimanual_newton.expert.scripted import ScriptedExpert
 from scenes.config import SceneConfig
 from scenes.layout import END_REASONS
@@ -77,7 +77,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.set_defaults(device="cuda")
     p.add_argument("--num-envs", type=int, default=4096, help="worlds")
     p.add_argument("--objects", type=int, default=8, help="blocks in every episode")
-    p.add_argument("--gap", type=float, default=0.10, help="table gap [m]")
+    p.add_argument("--gap", type=float, default=CurriculumConfig().gap_initial, help="table gap [m] (default: the curriculum's first)")
     p.add_argument("--env-steps", type=lambda s: int(s.replace("_", "")), default=100_000_000,
                    help="env steps (worlds x control steps) over all phases, split evenly")
     p.add_argument("--max-minutes", type=float, default=9.0, help="wall-clock bound of the whole run")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from scenes.layout import END_REASONS, NUM_ARMS  # noqa: F401 (END_REASONS: still read from here by a few modules, to go)
+from scenes.layout import NUM_ARMS
 
 
 END_NONE = wp.constant(0)

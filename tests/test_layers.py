@@ -143,27 +143,6 @@ def test_launch_check_sees_a_raw_launch(tmp_path, monkeypatch):
 
 HOME_PACKAGES = ("scenes", "kernels", "bimanual_newton", "train", "tools", "benchmarks", "tests")
 """Packages whose imports must name the defining module (the layered ones, the benchmarks and the tests)."""
-PENDING_REEXPORT_USERS = {
-    ("bimanual_newton/cli.py", "scenes.panda", "PandaConfig"), ("bimanual_newton/cli.py", "scenes.scene", "SceneConfig"),
-    ("bimanual_newton/cli.py", "bimanual_newton.sim", "SimConfig"), ("train/cli.py", "train.symmetry", "SYMMETRY_MODES"),
-    ("train/evaluate.py", "scenes.scene", "SceneConfig"), ("train/evaluation/strata.py", "kernels.task", "END_REASONS"),
-    ("train/ppo.py", "bimanual_newton.env", "Observation"), ("train/ppo.py", "bimanual_newton.spaces", "ACTION_DIM"),
-    ("train/ppo.py", "bimanual_newton.spaces", "policy_dim"), ("train/cli.py", "bimanual_newton.spaces", "TOKEN_DIM"),
-    ("train/cli.py", "bimanual_newton.spaces", "ACTION_DIM"),
-    ("tools/bench_sim.py", "bimanual_newton.sim", "SimConfig"), ("tools/bench_sim.py", "scenes.scene", "SceneConfig"),
-    ("tools/bench_env.py", "scenes.scene", "SceneConfig"), ("tools/demo.py", "bimanual_newton.sim", "SimConfig"),
-    ("tools/demo.py", "kernels.task", "END_REASONS"), ("tools/demo.py", "scenes.scene", "SceneConfig"),
-    ("tools/export_policy.py", "bimanual_newton.sim", "SimConfig"), ("tools/export_policy.py", "scenes.scene", "SceneConfig"),
-    ("tools/export_usd.py", "bimanual_newton.sim", "SimConfig"), ("tools/export_usd.py", "scenes.scene", "SceneConfig"),
-    ("tests/test_option_values.py", "kernels.task", "END_REASONS"), ("tests/test_option_values.py", "scenes.scene", "SceneConfig"),
-    ("tests/test_train_ppo.py", "bimanual_newton.buffers", "Observation"),
-    ("tests/test_train_ppo.py", "bimanual_newton.spaces", "ACTION_DIM"),
-    ("tests/test_train_reliability.py", "kernels.task", "END_REASONS"), ("tests/test_train_toy.py", "kernels.task", "END_REASONS"),
-    ("tests/test_train_toy.py", "scenes.scene", "SceneConfig"),
-    *{("tests/test_train_toy.py", "bimanual_newton.spaces", n) for n in ("TOKEN_DIM", "policy_dim", "TCP_POS", "FINGER_WIDTH",
-                                                                         "ACTION_DIM")},
-}
-"""(file, module, name) still imported through a re-export, in files being rewritten elsewhere: to go."""
 
 
 def _module_file(module: str) -> Path | None:
@@ -246,7 +225,7 @@ def test_every_name_is_imported_from_its_home():
     """A name comes from the module that defines it (``SceneConfig`` from ``scenes.config``, not through
     ``scenes.scene``); only a package's ``__init__`` re-exports. A chain of re-exports is how a light
     module ends up loading Warp."""
-    assert sorted(reexport_users() - PENDING_REEXPORT_USERS) == []
+    assert sorted(reexport_users()) == []
 
 
 def test_home_check_sees_a_reexport(tmp_path, monkeypatch):
@@ -332,8 +311,6 @@ finally:
 """
 
 
-@pytest.mark.xfail(strict=True, reason="train.cli.main calls bimanual_newton.cli.configure_warp, which imports warp, "
-                                       "for the toy too")
 def test_a_toy_training_run_loads_no_simulator(tmp_path):
     """``python -m train.sac --env toy`` trains an iteration and saves its checkpoint on torch alone."""
     r = subprocess.run([sys.executable, "-c", _TOY_RUN.format(simulator=SIMULATOR), str(tmp_path / "run")], cwd=ROOT,

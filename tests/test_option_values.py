@@ -29,10 +29,10 @@ from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfi
 from bimanual_newton.actions import action_rule
 from kernels.actions import action_inputs, apply_actions
 from bimanual_newton.sim import table_layout
-from kernels.task import END_REASONS
+from scenes.layout import END_REASONS
 from scenes.layout import FINGER_Q
 from scenes.panda import FINGER_TRAVEL
-from scenes.scene import SceneConfig
+from scenes.config import SceneConfig
 from tests.test_train_fast_update import random_batch
 from tests.test_train_sac_terms import batch_of_two, fake_sac
 from train import cli

@@ -16,7 +16,7 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from kernels.task import END_REASONS
+from scenes.layout import END_REASONS
 from tests.toy_runs import TINY_TOY_YAML, tiny_toy_runner
 from train import checkpoint, cli
 from train.replay import ReplayBuffer, ReplayConfig

@@ -8,11 +8,11 @@ import os
 import pytest
 import torch
 
-from bimanual_newton import spaces
 from bimanual_newton.reward import compute_reward
-from kernels.task import END_REASONS
-from scenes.scene import SceneConfig
 from bimanual_newton.toy import ToyConfig, ToyEnv, scripted_actions
+from scenes import spaces
+from scenes.config import SceneConfig
+from scenes.layout import END_REASONS
 
 
 def test_toy_env_keeps_the_env_contract():

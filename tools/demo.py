@@ -57,7 +57,7 @@ class Episode:
     expert_handovers: int
     """Handovers the expert completed."""
     end: str
-    """Why it ended (``kernels.task.END_REASONS``)."""
+    """Why it ended (``scenes.layout.END_REASONS``)."""
     high_goals: int
     """Goals higher above the resting height than d_eps: only a hand holding the block there reaches
     them (at most one per table, see ``TaskConfig.air_goal_prob``)."""

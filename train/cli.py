@@ -248,7 +248,8 @@ def build_runner(configs: dict, distributed: Distributed | None = None) -> Runne
 def main(argv=None):
     """``python -m train.sac``; bad input exits with status 2 and one line (see the module docstring)."""
     args = parse_args(argv)
-    configure_warp(args)  # Warp's module-load lines only with --verbose
+    if getattr(args, "train.env", None) != "toy":  # a toy run never loads the simulator
+        configure_warp(args)  # Warp's module-load lines only with --verbose
     with one_line_errors(PROG):
         try:
             if args.resume and args.init_from:

@@ -35,7 +35,7 @@ class Round:
     length: torch.Tensor
     """(N,) int64 control steps of the episode."""
     end_reason: torch.Tensor
-    """(N,) int64 ``kernels.task.END_REASONS`` code."""
+    """(N,) int64 ``scenes.layout.END_REASONS`` code."""
     start_positions: torch.Tensor
     """(N, K, 3) block positions of the first observation (scene frame)."""
     start_goals: torch.Tensor

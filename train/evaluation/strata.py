@@ -21,7 +21,7 @@ import torch
 
 from kernels.curriculum import CURRICULUM_GAP, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE
 from bimanual_newton.contract import VecEnv
-from kernels.task import END_REASONS
+from scenes.layout import END_REASONS
 
 from .rounds import Policy, Round, first_episodes
 
