@@ -176,6 +176,7 @@ def test_train_evaluate_bad_input_is_one_line_and_exit_2(case, files, capsys):
         assert fragment in line, f"{fragment!r} not in {line!r}"
 
 
+@pytest.mark.slow
 def test_real_processes_exit_2_with_one_line():
     env = {**os.environ, "PYTHONPATH": REPO}
     runs = [subprocess.Popen([sys.executable, "-m", module, *argv], cwd=REPO, env=env, text=True,

@@ -56,6 +56,7 @@ def handovers_from_positions(positions, goals, mask):
     return (((positions[..., 0] > 0) != (goals[..., 0] > 0)) & (mask > 0.5)).sum(-1)
 
 
+@pytest.mark.slow
 def test_every_episode_lands_in_exactly_one_stratum_and_counts_add_up(cli, mixed):
     report, rounds, _ = cli
     counts = report.counts["expert"]["expert"]
@@ -76,6 +77,7 @@ def test_every_episode_lands_in_exactly_one_stratum_and_counts_add_up(cli, mixed
     assert sum(e.sum() for e in counts.ends.values()) == counts.episodes.sum(), "every episode has one end reason"
 
 
+@pytest.mark.slow
 def test_success_equals_an_independent_count_from_final_observations(cli, mixed):
     env, episodes = mixed
     d_eps = env.config.task.success_distance
@@ -89,6 +91,7 @@ def test_success_equals_an_independent_count_from_final_observations(cli, mixed)
     assert bool(episodes.success[0]) and not bool(episodes.success[1])
 
 
+@pytest.mark.slow
 def test_handover_count_equals_goals_on_the_other_table(cli, mixed):
     seen = set()
     for e in [r[-1] for r in cli[1]] + [mixed[1]]:
@@ -129,6 +132,7 @@ def test_mean_and_std_over_two_checkpoints_by_hand(tmp_path):
     assert "| 1 | 0 | 15.0 ± 7.1 (4) |" in (tmp_path / "table1.md").read_text()
 
 
+@pytest.mark.slow
 def test_expert_solves_one_block_local_and_handover(cli):
     report, _, out = cli
     strata = report.summaries["expert"]["strata"]
@@ -140,6 +144,7 @@ def test_expert_solves_one_block_local_and_handover(cli):
     assert (out / "results.json").stat().st_size > 0 and (out / "table1.csv").read_text().startswith("group,")
 
 
+@pytest.mark.slow
 def test_plots_are_nonempty_pngs(cli):
     from PIL import Image
 
@@ -157,6 +162,7 @@ def block_pixels(image: np.ndarray) -> np.ndarray:
     return np.abs(image.astype(float) - colour).max(-1) < 30
 
 
+@pytest.mark.slow
 def test_animation_has_one_frame_per_step_and_shows_the_blocks_moving(cli, mixed, tmp_path):
     from PIL import Image
 

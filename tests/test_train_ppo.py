@@ -24,6 +24,7 @@ def smoke_run(tmp_path_factory):
     return trainer, log_dir
 
 
+@pytest.mark.slow
 def test_the_smoke_run_writes_a_checkpoint_and_the_sac_metric_names(smoke_run):
     from tools.plot_training import derived_scalars, read_scalars
 
@@ -45,6 +46,7 @@ def test_the_smoke_run_writes_a_checkpoint_and_the_sac_metric_names(smoke_run):
         assert "blocks/rearranged" in derived_scalars(scalars)
 
 
+@pytest.mark.slow
 def test_load_ppo_policy_acts_on_a_fresh_env(smoke_run, tmp_path):
     trainer, log_dir = smoke_run
     env = make_env(3, device="cpu", config=EnvConfig(seed=11))
@@ -72,6 +74,7 @@ def test_load_ppo_policy_acts_on_a_fresh_env(smoke_run, tmp_path):
         ppo.load_ppo_policy(str(tmp_path / "sac_like.pt"))
 
 
+@pytest.mark.slow
 def test_resume_restores_the_learner_and_counts_on(smoke_run, tmp_path):
     _, log_dir = smoke_run
     saved = torch.load(log_dir / "checkpoint.pt", weights_only=False)
@@ -195,6 +198,7 @@ def test_bad_yaml_values_exit_2(tmp_path, capsys):
     assert len(err) == 1 and "PPOConfig.gamma must be in [0.0, 1.0], got 1.5" in err[0]
 
 
+@pytest.mark.slow
 def test_train_evaluate_reads_the_smoke_runs_checkpoint(smoke_run, tmp_path, monkeypatch):
     """The smoke run's checkpoint through `python -m train.evaluate` (1 block, 2 CPU worlds): every
     stratum's episodes are counted, the tables name the checkpoint, and the file is read once."""
