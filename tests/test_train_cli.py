@@ -8,6 +8,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from tests.toy_runs import TINY_TOY_YAML
 from train import cli
 from train.runner import Runner
@@ -26,6 +28,7 @@ def test_main_saves_the_final_checkpoint_once(tmp_path, monkeypatch):
     assert runner.iteration == 2 and (tmp_path / "run" / "checkpoint.pt").exists()
 
 
+@pytest.mark.slow
 def test_the_sim_run_prints_warp_module_lines_only_with_verbose(tmp_path):
     """Both spellings on the CPU sim env (Warp loads its modules there; the toy loads no Warp)."""
     env = {**os.environ, "PYTHONPATH": REPO}

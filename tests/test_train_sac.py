@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 import torch
 from torch import nn
 
@@ -82,6 +84,7 @@ def test_same_seed_gives_identical_first_losses(tmp_path):
     assert runner.first_losses != losses[0]  # the seed matters
 
 
+@pytest.mark.slow
 def test_smoke_run_on_the_sim_writes_a_checkpoint_and_resumes(tmp_path):
     log_dir = str(tmp_path / "D")
     cmd = [sys.executable, "-m", "train.sac", "--device", "cpu", "--num-envs", "4", "--log-dir", log_dir]
