@@ -1,4 +1,4 @@
-"""The command line generated from the config dataclasses (``bimanual_newton.cli.add_config_flags``):
+"""The command line generated from the config dataclasses (``bimanual_newton.config_flags.add_config_flags``):
 every field a flag ``--<section>.<field>`` typed, documented and defaulted from its dataclass; the
 short flags users type are aliases with their old syntax; settings layer defaults < checkpoint <
 preset < YAML < flags; errors name the flag. The expected configs are written by hand."""
@@ -10,7 +10,8 @@ import dataclasses
 
 import pytest
 
-from bimanual_newton import cli as flags
+from bimanual_newton import cli as tool_cli
+from bimanual_newton import config_flags as flags
 from bimanual_newton.config import CurriculumConfig, EnvConfig, TaskConfig
 from bimanual_newton.toy import ToyConfig
 from scenes.config import PandaConfig
@@ -169,7 +170,7 @@ def unlike_default(name: str, default, choices: tuple | None) -> tuple[object, l
 
 def test_every_field_of_every_section_has_a_flag_that_sets_it():
     """For each leaf field: a value unlike its default, typed as the command line types it, comes back."""
-    parser = flags.ArgumentParser(prog="t")
+    parser = tool_cli.ArgumentParser(prog="t")
     sections = {**cli.SECTIONS, **cli.ENV_SECTIONS}
     flags.add_config_flags(parser, sections)
     count = 0
@@ -286,15 +287,15 @@ def test_tools_read_their_defaults_and_physics_flags_from_the_fields():
 
     assert evaluate.parse_args(["--expert"]).gap == CurriculumConfig().gap_final
     parser = argparse.ArgumentParser()
-    flags.add_common_args(parser)
-    flags.add_sim_args(parser)
-    flags.add_scene_args(parser)
+    tool_cli.add_common_args(parser)
+    tool_cli.add_sim_args(parser)
+    tool_cli.add_scene_args(parser)
     for argv in (["--iterations", "10", "--link-collisions", "off"],
                  ["--sim.solver-iterations", "10", "--scene.panda.link-collisions", "off"]):
         args = parser.parse_args(argv)
-        assert flags.sim_config(args).solver_iterations == 10 and not flags.scene_config(args).panda.link_collisions
+        assert tool_cli.sim_config(args).solver_iterations == 10 and not tool_cli.scene_config(args).panda.link_collisions
     args = parser.parse_args([])
-    assert flags.sim_config(args) == EnvConfig().sim and flags.scene_config(args) == EnvConfig().scene
+    assert tool_cli.sim_config(args) == EnvConfig().sim and tool_cli.scene_config(args) == EnvConfig().scene
     assert TaskConfig().steps_per_object == 100
 
 

@@ -34,11 +34,12 @@ import warp as wp
 
 from bimanual_newton import ActionConfig, BimanualEnv, CurriculumConfig, EnvConfig, make_env, resolve_device
 from bimanual_newton.cli import (
-    ArgumentParser, add_config_flags, add_scene_args, add_sim_args, add_timing_args, append_result, check_device,
+    ArgumentParser, add_scene_args, add_sim_args, add_timing_args, append_result, check_device,
     check_timing_args, configure_warp, health_fields, health_line, one_line_errors, scene_config, sim_config,
     tool_config, world_counts,
 )
 from bimanual_newton.config import SafetyConfig
+from bimanual_newton.config_flags import add_config_flags
 from bimanual_newton.timing import kernel_profile, time_steps
 
 ALIASES = {"--substep-ik": "action.substep_ik", "--safety": "safety.enabled"}

@@ -1,7 +1,7 @@
 """``python -m train.sac`` (or ``python -m train``): flags and YAML into config dataclasses, then env,
 agent and runner. Quiet like the tools: Warp's module-load lines only with ``--verbose``.
 
-Every field of every config is a flag, generated from the dataclass (:func:`bimanual_newton.cli.add_config_flags`):
+Every field of every config is a flag, generated from the dataclass (:func:`bimanual_newton.config_flags.add_config_flags`):
 ``--<section>.<field>`` for the sections ``train``, ``sac``, ``network``, ``replay``, ``relabel``,
 ``env`` (:class:`bimanual_newton.EnvConfig`, nested: ``--env.task.steps-after-success``) and ``toy``
 (:class:`bimanual_newton.toy.ToyConfig`, with ``--env toy``); its help is the field's docstring and
@@ -26,7 +26,7 @@ import time
 
 import torch
 
-from bimanual_newton import cli as flags
+from bimanual_newton import config_flags as flags
 from bimanual_newton.cli import ArgumentParser, check_device, configure_warp, one_line_errors
 from bimanual_newton.config import EnvConfig, config_from_dict  # the project's one config loader
 from bimanual_newton.toy import ToyConfig
@@ -76,7 +76,7 @@ flags still override them."""
 
 def parse_args(argv=None) -> argparse.Namespace:
     """The command line; the config fields given land as ``args.<section>.<field>``
-    (:func:`bimanual_newton.cli.config_values`)."""
+    (:func:`bimanual_newton.config_flags.config_values`)."""
     p = ArgumentParser(prog=PROG, description="Symmetry-aware SAC with object-centric relabelling (Li et al., "
                        "ICRA 2023): flags and YAML into config dataclasses, then env, agent and runner. Every "
                        "config field is a flag --SECTION.FIELD, grouped by section below; the short flags are "

@@ -43,9 +43,9 @@ from rsl_rl.models import MLPModel
 from rsl_rl.runners import OnPolicyRunner
 from tensordict import TensorDict
 
-from bimanual_newton.cli import ArgumentParser, add_config_flags, config_values, field_names, merge, one_line_errors
-from bimanual_newton.cli import plain, typed_flags
-from bimanual_newton.cli import with_flag as cli_with_flag
+from bimanual_newton.cli import ArgumentParser, one_line_errors
+from bimanual_newton.config_flags import add_config_flags, config_values, field_names, merge, plain, typed_flags
+from bimanual_newton.config_flags import with_flag as cli_with_flag
 from bimanual_newton.config import EnvConfig, config_from_dict
 from bimanual_newton.config import _check_range as _check  # the project's range check and message
 from bimanual_newton.contract import Observation
@@ -372,7 +372,7 @@ SWITCHES = ("--shaping",)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    """Every config field as ``--<section>.<field>`` (:func:`bimanual_newton.cli.add_config_flags`),
+    """Every config field as ``--<section>.<field>`` (:func:`bimanual_newton.config_flags.add_config_flags`),
     the :data:`ALIASES`, ``--resume`` and ``--config``."""
     p = ArgumentParser(prog=PROG, description=plain(__doc__.split("\n")[0]))
     p.add_argument("--resume", metavar="PATH", help="continue from a train.ppo checkpoint")
