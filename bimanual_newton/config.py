@@ -39,6 +39,7 @@ class SimConfig:
     """Newton-solver iteration cap per substep. Under motion the slowest of all worlds sets every
     substep's count; 6 instead of 20: a faster env step, the scripted expert as good (benchmarks/RESULTS.md)."""
     ls_iterations: int = 20
+    """Line-search iterations of the solver per solver iteration."""
     tolerance: float = 1e-8
     """Solver stops when the relative cost improvement or gradient falls below this (MuJoCo's default)."""
     ls_tolerance: float = 0.01
@@ -188,6 +189,7 @@ class TaskConfig:
     """Truncate once every block has been idle for more than this many control steps: it moved
     less than ``idle_motion`` in each and was not at its goal (reference max_ag_unmoved_steps)."""
     idle_motion: float = 0.002
+    """A block that moved less than this in a control step is idle [m] (``idle_steps``)."""
     early_end_start: int = 30
     """No idle, fallen-block or pad-on-table end before this control step (reference
     early_termin_step): an untouched world ends at step 30, not at 26."""
@@ -308,19 +310,27 @@ class CurriculumConfig:
     """
 
     mode: str = "success"
+    """``success``: the rules advance the curricula; ``fixed``: the initial values are held."""
     gap_initial: float = TABLE_GAP
     """Table gap every episode starts from [m] (``scenes.config.TABLE_GAP``, the one default)."""
     gap_final: float = 0.30
+    """Largest table gap the curriculum reaches [m]."""
     gap_step: float = 0.05
+    """Table-gap increment each time its rule fires [m]."""
     gap_threshold: float = 0.3
     """Advance the gap when 2-object, 1-handover success exceeds this."""
     opposite_initial: float = 0.2
+    """Probability that a block's goal is on the other table, at the start."""
     opposite_final: float = 0.8
+    """Largest opposite-goal probability the curriculum reaches."""
     opposite_step: float = 0.3
+    """Opposite-goal probability increment each time its rule fires."""
     opposite_threshold: float = 0.7
     """Raise the opposite-goal probability when 1-object local (0-handover) success exceeds this."""
     objects_initial: float = 1.0
+    """Object count at the start (a fractional count is the chance of one more block)."""
     objects_final: float = 8.0
+    """Largest object count the curriculum reaches."""
     objects_first_step: float = 0.1
     """Object count step from 1 to 2. The object-count rule (reference configs os_gap_num, num_28; the
     fractional count is the chance of one more block): below 2 objects, += ``objects_first_step``
@@ -450,6 +460,7 @@ class EnvConfig:
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     seed: int = 0
+    """Seeds the env's episode draws (starts, goals, table splits)."""
 
     def __post_init__(self):
         # One workspace for everything that reads it (action kernel, expert, exported policy).

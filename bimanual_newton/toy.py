@@ -66,6 +66,7 @@ class ToyConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
     seed: int = 0
+    """Seeds the toy's episode draws."""
 
     def __post_init__(self):
         if not 1 <= self.num_objects <= self.scene.max_objects:

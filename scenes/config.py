@@ -83,8 +83,11 @@ class SceneConfig:
     object_size: tuple[float, float, float] = (0.04, 0.04, 0.20)
     """Block extent; blocks lie on the table with the long side horizontal."""
     object_mass: float = 0.1
+    """Mass of each block [kg]."""
     object_friction: float = 1.0
+    """Friction coefficient of the blocks."""
     table_friction: float = 0.6
+    """Friction coefficient of the table tops."""
     park_height: float = 3.0
     """Height at which inactive blocks are parked, far above every other body [m]."""
     panda: PandaConfig = field(default_factory=PandaConfig)

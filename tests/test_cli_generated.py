@@ -135,7 +135,8 @@ def test_help_is_grouped_by_section_with_docstrings_and_the_dataclass_defaults(c
     # by hand: each flag's first docstring sentence and its default
     assert option_help(text, "--moved-rule").endswith("or step (Alg. 1 as written: moved in step t, or at its goal "
                                                       "after it). (default window)")
-    assert option_help(text, "--batch-size") == "--batch-size N, --sac.batch-size N (default 4096)"
+    assert option_help(text, "--batch-size") == ("--batch-size N, --sac.batch-size N Transitions per update, drawn from "
+                                                 "the replay (the demo share included). (default 4096)")
     assert option_help(text, "--env.curriculum.gap-initial").endswith("(scenes.config.TABLE_GAP, the one "
                                                                       "default). (default 0.1)")  # reST markup out
     assert option_help(text, "--toy.task.steps-per-object").endswith("(default 25)")  # ToyConfig's own TaskConfig
@@ -223,7 +224,8 @@ SHORT_FLAGS = ("--num-envs", "--device", "--seed", "--max-minutes", "--max-itera
 
 def test_docstrings_and_choices_are_read_from_the_dataclasses():
     assert flags.field_docs(RelabelConfig)["moved_rule"].startswith("Which objects keep hindsight goals")
-    assert "num_envs" not in flags.field_docs(TrainConfig)  # a field without a docstring has none
+    assert "scene" not in flags.field_docs(EnvConfig)  # a field without a docstring has none
+    assert flags.field_docs(TrainConfig)["num_envs"] == "Parallel worlds of the training env."
     assert flags.first_sentence("A (Alg. 1. x) b, e.g. c. Second. Third") == "A (Alg. 1. x) b, e.g. c."
     assert flags.field_choices(NetworkConfig)["symmetry"] == SYMMETRY_MODES
     assert flags.field_choices(TrainConfig)["env"] == ("sim", "toy")  # a literal tuple in the check

@@ -36,6 +36,7 @@ class NetworkConfig:
     width: int = 256
     """Token width after the input layer and in every attention block."""
     heads: int = 4
+    """Attention heads of each Transformer block."""
     layers: int = 3
     """Self-attention blocks."""
     feedforward: int = 512

@@ -52,14 +52,17 @@ class TrainConfig:
     env: str = "sim"
     """sim (the Newton env) or toy (bimanual_newton.toy, pure torch)."""
     num_envs: int = 1024
+    """Parallel worlds of the training env."""
     device: str | None = None
     """cpu, cuda, cuda:N; None: CUDA when available."""
     seed: int = 0
+    """Seeds the env's episodes, the networks' initialisation and the replay sampling: one seed, one run."""
     max_minutes: float = 0.0
     """Stop after this much training wall-clock (0: no limit)."""
     max_iterations: int = 0
     """Stop at this iteration count, counted over resumes (0: no limit)."""
     log_dir: str = "runs/sac"
+    """Where metrics.jsonl, TensorBoard scalars, checkpoint.pt and best.pt are written."""
     steps_per_iteration: int = 1
     """Env steps of every world per iteration."""
     replay_ratio: float = 32.0
@@ -79,6 +82,7 @@ class TrainConfig:
     log_every: int = 50
     """Iterations between host reads: progress line, TensorBoard scalars."""
     checkpoint_minutes: float = 10.0
+    """Minutes between periodic checkpoints (0: only the one at the end of the run)."""
     eval_every: int = 0
     """Iterations between evaluations (0: none): one deterministic episode per world, success by
     object count x handover count (``PeriodicEvaluation.evaluate``), logged and on the progress line."""

@@ -60,12 +60,15 @@ class SACConfig:
     lr: float = 4.8e-4
     """Adam learning rate of actor, critic and alpha."""
     batch_size: int = 4096
+    """Transitions per update, drawn from the replay (the demo share included)."""
     gamma: float = 0.98
+    """Discount factor of the TD target."""
     tau: float = 0.005
     """Polyak weight of the online critic in each target update."""
     huber_delta: float = 1.0
     """Huber loss threshold of the critic (0: plain squared error)."""
     initial_alpha: float = 0.0035
+    """Entropy temperature at the start; learned from there towards ``target_entropy``."""
     target_entropy: float = -8.0
     """Target entropy of the whole 8-dim action [nats]: the usual -|A| = -8; the reference +ln 8
     (``REFERENCE_TARGET_ENTROPY``). With the shared actor log π sums both arms' halves, so it is
