@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import pytest
 import torch
@@ -257,3 +258,17 @@ def test_the_update_count_rounds_to_nearest_not_up():
     assert updates_for_ratio(10.0, 1000, 4096) == 2
     assert updates_for_ratio(0.6, 4096, 4096) == 1
     assert updates_for_ratio(2.6, 4096, 4096) == 3
+
+
+def test_the_progress_line_says_what_has_not_happened_yet(tmp_path, capsys):
+    """Before any episode ended and any update ran, the line says so ("success -", "no update yet")
+    instead of printing nan; once both happened it prints the numbers."""
+    runner = tiny_runner(tmp_path, "--max-iterations", "1", "--log-every", "1")
+    runner.train = dataclasses.replace(runner.train, warmup_steps=10 ** 6)  # no update
+    runner.run()
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "success - (0 ep)" in line and "| no update yet" in line and "nan" not in line, line
+    runner = tiny_runner(tmp_path, "--max-iterations", "30", "--log-every", "30", name="later")
+    runner.run()
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert re.search(r"success \d\.\d{3} \(\d+ ep\)", line) and re.search(r"\| q -?\d+\.\d\d alpha \d\.\d{4}", line), line

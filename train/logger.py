@@ -97,12 +97,12 @@ class Logger:
         line = (f"it {iteration} | steps {env_steps:,} | {s['perf/env_steps_per_s']:,.0f} steps/s"
                 f" | {s['perf/updates_per_s']:.1f} upd/s (ratio {self.replay_ratio:.1f}:"
                 f" {self.updates_per_iteration}/it, {self.agent.update_mode}, {slots}/{self.env.max_objects} slots)"
-                f" | success {s['success/all']:.3f} ({episodes} ep)")
+                f" | success {format(s['success/all'], '.3f') if episodes else '-'} ({episodes} ep)")
         if "eval/success" in s:
             line += f" | eval {s['eval/success']:.3f}"
         line += (f" | gap {s['curriculum/table_gap']:.2f} opp {s['curriculum/opposite_goal_prob']:.2f}"
-                 f" obj {s['curriculum/object_count']:.2f}"
-                 f" | q {s.get('q/mean', float('nan')):.2f} alpha {s.get('alpha', float('nan')):.4f}")
+                 f" obj {s['curriculum/object_count']:.2f}")
+        line += f" | q {s['q/mean']:.2f} alpha {s['alpha']:.4f}" if "q/mean" in s else " | no update yet"
         if "perf/overlapped_ms_per_iteration" in s:
             line += f" | env beside learner {s['perf/overlapped_ms_per_iteration']:.1f} ms"
         elif "perf/env_ms_per_iteration" in s:
