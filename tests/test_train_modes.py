@@ -65,6 +65,19 @@ def test_cuda_graph_under_torchrun_is_refused_before_the_env_is_built(tmp_path, 
     assert built == []
 
 
+def test_main_refuses_cuda_graph_under_torchrun_before_joining_the_process_group(tmp_path, monkeypatch, capsys):
+    """``torchrun ... -m train.sac --update-mode cuda_graph``: one line naming the flag, exit 2, and
+    neither the process group nor the env was started."""
+    joined = []
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setattr(cli, "init_distributed", lambda *a: joined.append(a))
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["--env", "toy", "--device", "cpu", "--update-mode", "cuda_graph", "--log-dir", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert stop.value.code == 2 and joined == [] and len(err.splitlines()) == 1, err
+    assert "--update-mode: SACConfig.update_mode 'cuda_graph' is for one process" in err, err
+
+
 def test_hiding_the_partner_arm_in_the_env_is_refused_under_symmetry(tmp_path):
     yaml = tmp_path / "hide.yaml"
     yaml.write_text("env: {task: {hide_partner_arm: true}}\n")

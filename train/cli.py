@@ -32,7 +32,7 @@ from bimanual_newton.config import EnvConfig, config_from_dict  # the project's 
 from bimanual_newton.toy import ToyConfig
 
 from .checkpoint import CheckpointError, check_resumable, config_changes, describe, read_checkpoint, saved_defaults
-from .distributed import Distributed, init_distributed, shutdown_distributed
+from .distributed import Distributed, init_distributed, shutdown_distributed, torchrun_world_size
 from .networks import NetworkConfig
 from .relabel import RelabelConfig
 from .replay import Batch, ReplayBuffer, ReplayConfig
@@ -264,14 +264,10 @@ def main(argv=None):
             check_device(configs["train"].device)
             if saved:
                 check_resumable(start, saved, configs)  # before the env is built
+            check_one_process(configs["sac"], torchrun_world_size() > 1)  # before the process group too
         except (ValueError, TypeError) as e:
             raise type(e)(with_flag(str(e), args)) from None
     distributed, device = init_distributed(configs["train"].device)
-    with one_line_errors(PROG):
-        try:
-            check_one_process(configs["sac"], distributed.active)
-        except ValueError as e:
-            raise ValueError(with_flag(str(e), args)) from None
     if device is not None:
         configs["train"] = dataclasses.replace(configs["train"], device=device)
     try:

@@ -104,13 +104,18 @@ class CurriculumSync:
         self.env.advance_curriculum(self.stats)
 
 
+def torchrun_world_size() -> int:
+    """The job size ``torchrun`` put in the environment (WORLD_SIZE; 1: not under torchrun)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
 def init_distributed(device: str | None) -> tuple[Distributed, str | None]:
     """Join the ``torchrun`` job named by the environment (RANK, WORLD_SIZE, LOCAL_RANK), if any.
 
     Returns the rank info and the device this rank uses: ``cuda:LOCAL_RANK`` for CUDA runs,
     the given device otherwise.
     """
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    world_size = torchrun_world_size()
     if world_size <= 1:
         return Distributed(), device
     rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
