@@ -272,3 +272,23 @@ def test_the_progress_line_says_what_has_not_happened_yet(tmp_path, capsys):
     runner.run()
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert re.search(r"success \d\.\d{3} \(\d+ ep\)", line) and re.search(r"\| q -?\d+\.\d\d alpha \d\.\d{4}", line), line
+
+
+def test_a_side_env_that_cannot_be_built_falls_back_to_the_training_env(tmp_path, capsys):
+    """Building the second env fails (here: a RuntimeError as from running out of device memory):
+    one warning line, the evaluation runs in the training env, whose worlds then restart."""
+    runner, env = scripted_eval_runner(tmp_path, side_env=True)
+
+    class Unbuildable(ToyEnv):
+        def __init__(self, *args, **kwargs):
+            raise RuntimeError("CUDA out of memory. Tried to allocate 2.00 GiB\nmore detail")
+
+    runner.outside.training_env.__class__ = Unbuildable  # type(env) is what the side env is built from
+    obs = env.reset()
+    env.steps_taken = 0
+    table = runner.evaluation.evaluate(check_every=4)
+    assert "warning: no side env for evaluation and demos (CUDA out of memory. Tried to allocate 2.00 GiB)" in capsys.readouterr().out
+    assert table[..., 1].sum() == 16 and env.steps_taken > 0
+    env.episode_step.fill_(5)
+    runner.outside.restart_if_stepped(obs)
+    assert not env.episode_step.any()
