@@ -52,8 +52,9 @@ class OutsideEnv:
             try:
                 self._env = type(env)(env.num_envs, str(env.torch_device), env.config)
             except RuntimeError as e:  # e.g. out of device memory: a long run goes on without it
-                print(f"warning: no side env for evaluation and demos ({str(e).splitlines()[0] if str(e) else type(e).__name__}); "
-                      "they step the training env, whose worlds restart afterwards", flush=True)
+                reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+                print(f"warning: no side env for evaluation and demos ({reason}); they step the training env, "
+                      "whose worlds restart afterwards", flush=True)
                 self.side_env = False
                 return env
         with torch.no_grad():
