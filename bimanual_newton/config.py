@@ -298,6 +298,7 @@ class TaskConfig:
 
 
 OBJECTS_RULES = ("capped", "reference")
+GAP_RULES = ("nho", "2ho")
 """``CurriculumConfig.objects_rule`` names, in the order of ``kernels.curriculum`` OBJECTS_* codes."""
 
 
@@ -306,7 +307,10 @@ class CurriculumConfig:
     """Curricula on table gap, opposite-goal probability and object count (advance on success).
 
     ``mode="fixed"`` holds the initial values (ablations, demos, evaluations; :meth:`fixed`);
-    ``"success"`` applies the rules.
+    ``"success"`` applies the rules. The rules decide on cohorts of episodes (``kernels.curriculum``):
+    a window opens after each decision and admits the episodes begun in it for at least
+    ``cohort_steps`` env steps and ``cohort_episodes`` episodes; once all of them have ended, at
+    most one rule fires (opposite, gap, count) and the next window opens.
     """
 
     mode: str = "success"
@@ -318,7 +322,12 @@ class CurriculumConfig:
     gap_step: float = 0.05
     """Table-gap increment each time its rule fires [m]."""
     gap_threshold: float = 0.3
-    """Advance the gap when 2-object, 1-handover success exceeds this."""
+    """Advance the gap when handover success at the current count exceeds this: below 2 blocks the
+    1-block, 1-handover bin (the reference's 1ho stage); from 2 blocks as ``gap_rule`` says."""
+    gap_rule: str = "nho"
+    """The gap rule's statistic from 2 blocks on: ``"nho"`` the 2-block, 1-handover bin (the reference's
+    multi-block stage, and the paper's "2-object 1-handover success"); ``"2ho"`` every 2-block episode
+    with a handover (the reference's 2ho stage)."""
     opposite_initial: float = 0.2
     """Probability that a block's goal is on the other table, at the start."""
     opposite_final: float = 0.8
@@ -358,8 +367,22 @@ class CurriculumConfig:
     objects_max_handovers: int | None = None
     """Handover counts 0..this (at most n) enter the mean at the current count n; None: every count.
     The reference's: 2 (with ``objects_rule="reference"``)."""
-    min_episodes: int = 200
-    """Episodes a statistic needs (since the last change) before its rule may fire."""
+    objects_next_min_episodes: int = 20
+    """At a fractional count n + f: the count rule waits for a cohort with this many (n + 1)-block
+    episodes (the window stays open for them, up to ``cohort_max_steps``); 0: no such gate (the
+    reference's: the count rises on the smaller count's success alone)."""
+    objects_next_threshold: float = 0.7
+    """At a fractional count n + f: the count rises only while the (n + 1)-block mean success exceeds
+    this x f (at 1.1: 0.07, at 1.9: 0.63, near the 0.7 that the next whole count must pass)."""
+    min_episodes: int = 50
+    """Episodes a rule's statistic (its bin in one cohort) needs before it may fire."""
+    cohort_steps: int = 10
+    """Env steps a window admits new episodes, at least."""
+    cohort_episodes: int = 200
+    """Episodes a cohort admits, at least (summed over ranks): with fewer worlds than
+    ``cohort_episodes`` / ``cohort_steps`` episode ends per step the window stays open longer."""
+    cohort_max_steps: int = 200
+    """A window closes after this many steps even without ``objects_next_min_episodes``."""
     gap_jitter: float = 0.01
     """Each world's gap = curriculum gap + U(0, gap_jitter), capped at ``gap_final`` (the reference
     caps it at its final gap: at the curriculum's end every world has the final gap)."""
@@ -384,8 +407,18 @@ class CurriculumConfig:
             _check_range("CurriculumConfig", name, getattr(self, name), 1e-6, 16.0)
         for name in ("gap_threshold", "opposite_threshold", "objects_threshold", "objects_first_threshold"):
             _check_range("CurriculumConfig", name, getattr(self, name), 0.0, 1.0)
-        if self.min_episodes < 1:
-            raise ValueError(f"CurriculumConfig.min_episodes must be >= 1, got {self.min_episodes}")
+        if self.gap_rule not in GAP_RULES:
+            raise ValueError(f"CurriculumConfig.gap_rule must be one of {GAP_RULES}, got {self.gap_rule!r}")
+        _check_range("CurriculumConfig", "objects_next_threshold", self.objects_next_threshold, 0.0, 1.0)
+        for name in ("min_episodes", "cohort_steps", "cohort_episodes", "cohort_max_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"CurriculumConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.objects_next_min_episodes < 0:
+            raise ValueError(f"CurriculumConfig.objects_next_min_episodes must be >= 0, got "
+                             f"{self.objects_next_min_episodes}")
+        if self.cohort_max_steps < self.cohort_steps:
+            raise ValueError(f"CurriculumConfig.cohort_max_steps ({self.cohort_max_steps}) must be >= cohort_steps "
+                             f"({self.cohort_steps})")
         _check_range("CurriculumConfig", "gap_jitter", self.gap_jitter, 0.0, 1.0)
 
     @classmethod

@@ -91,6 +91,16 @@ class VecEnv(Protocol):
 
     def clear_episode_stats(self) -> None: ...
 
-    def advance_curriculum(self, stats: torch.Tensor) -> None:
-        """Apply the curriculum rules to ``stats`` (shaped as ``curriculum_stats``)."""
+    @property
+    def curriculum_pacing(self) -> torch.Tensor:
+        """(``kernels.curriculum.PACING_SIZE``,) float32, the curricula's cohort window."""
+        ...
+
+    def restart_cohort(self) -> None:
+        """Open a new cohort window now with empty statistics (after cutting the running episodes)."""
+        ...
+
+    def advance_curriculum(self, stats: torch.Tensor, pacing: torch.Tensor) -> None:
+        """One pacing step of the curriculum rules on ``stats`` (shaped as ``curriculum_stats``) and
+        ``pacing`` (as ``curriculum_pacing``)."""
         ...

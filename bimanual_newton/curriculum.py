@@ -8,7 +8,7 @@ from kernels.curriculum import (
     CURRICULUM_GAP, CURRICULUM_NAMES, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, CurriculumRules, advance_curriculum,
 )
 
-from .config import OBJECTS_RULES, CurriculumConfig
+from .config import GAP_RULES, OBJECTS_RULES, CurriculumConfig
 
 
 def initial_curriculum(config: CurriculumConfig, device=None) -> wp.array:
@@ -32,7 +32,13 @@ def curriculum_rules(config: CurriculumConfig) -> CurriculumRules:
     r.objects_rule = OBJECTS_RULES.index(config.objects_rule)
     r.objects_bin_episodes = float(config.objects_bin_episodes)
     r.objects_threshold = config.objects_threshold
+    r.gap_rule = GAP_RULES.index(config.gap_rule)
+    r.objects_next_min_episodes = float(config.objects_next_min_episodes)
+    r.objects_next_threshold = config.objects_next_threshold
     r.min_episodes = float(config.min_episodes)
+    r.cohort_steps = float(config.cohort_steps)
+    r.cohort_episodes = float(config.cohort_episodes)
+    r.cohort_max_steps = float(config.cohort_max_steps)
     return r
 
 
@@ -41,7 +47,9 @@ def curriculum_dict(values) -> dict[str, float]:
     return {name: float(values[i]) for i, name in enumerate(CURRICULUM_NAMES)}
 
 
-def advance_curricula(config: CurriculumConfig, *, rules: CurriculumRules, stats: wp.array, curriculum: wp.array):
-    """Let the success rules fire (``mode="success"``); ``mode="fixed"`` holds every value."""
+def advance_curricula(config: CurriculumConfig, *, rules: CurriculumRules, stats: wp.array, curriculum: wp.array,
+                      pacing: wp.array):
+    """One step of the cohort pacing and the success rules (``mode="success"``); ``mode="fixed"``
+    holds every value."""
     if config.mode == "success":
-        advance_curriculum(rules=rules, stats=stats, curriculum=curriculum)
+        advance_curriculum(rules=rules, stats=stats, curriculum=curriculum, pacing=pacing)

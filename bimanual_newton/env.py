@@ -17,7 +17,8 @@ import warp as wp
 
 from kernels.actions import (action_inputs, apply_actions, set_target_rotation, smooth_tcp_targets,
                              start_substep_targets)
-from kernels.curriculum import accumulate_episode_stats
+from kernels.curriculum import (PACING_COUNTS, PACING_OPEN, PACING_STEPS, accumulate_episode_stats, admit_episodes,
+                                count_cohort_episodes, opened_pacing)
 from kernels.observations import compute_observations, observation_layout, update_tcp_motion
 from kernels.reset import clear_solver_warmstart, episode_start, sample_episodes
 from kernels.safety import penalise_finger_forces
@@ -74,10 +75,15 @@ class BimanualEnv:
         self.curriculum_stats_buf = wp.zeros((k + 1, k + 1, 2), dtype=wp.float32, device=dev)
         self.episode_stats_buf = wp.zeros((k + 1, k + 1, 2), dtype=wp.float32, device=dev)
         """Success/episode counts per (objects, handovers) since :meth:`clear_episode_stats`."""
+        self.curriculum_pacing_buf = opened_pacing(dev)
+        """The curricula's cohort window (``kernels.curriculum.PACING_*``)."""
+        self.in_cohort = wp.zeros(n, dtype=wp.int32, device=dev)
+        """(N,) 1: the world's running episode belongs to the curricula's cohort."""
         # The contract's torch views of the three (``bimanual_newton.contract.VecEnv``).
         self.curriculum = wp.to_torch(self.curriculum_buf)
         self.curriculum_stats = wp.to_torch(self.curriculum_stats_buf)
         self.episode_stats = wp.to_torch(self.episode_stats_buf)
+        self.curriculum_pacing = wp.to_torch(self.curriculum_pacing_buf)
         self._curriculum_rules = curriculum_rules(cfg.curriculum)
         self._force_rule = force_rule(cfg.safety)
         self._action_rule = action_rule(cfg.action, self.sim.config.control_dt, cfg.scene.panda.arm_drive)
@@ -129,7 +135,8 @@ class BimanualEnv:
         return curriculum_dict(self.curriculum_buf.numpy().tolist())
 
     def reset(self) -> Observation:
-        """Start a new episode in every world."""
+        """Start a new episode in every world; the curricula's cohort restarts with them."""
+        self.restart_cohort()
         with self._scoped_stream():
             self._reset_worlds(self._all_worlds)
         return self._obs
@@ -167,17 +174,29 @@ class BimanualEnv:
     def clear_episode_stats(self):
         self.episode_stats_buf.zero_()
 
-    def advance_curriculum(self, stats: wp.array | torch.Tensor):
-        """Apply the curriculum rules to ``stats`` (e.g. summed over training processes) instead of
-        the env's own window; zeroes ``stats`` when a value advances, as the in-step rule does.
+    def restart_cohort(self):
+        """Open a new cohort window now, with empty statistics: the running episodes leave the
+        cohort (a full reset cuts them, so they could never end as counted). Decision counts stay."""
+        with torch.no_grad():
+            wp.to_torch(self.in_cohort).zero_()
+            self.curriculum_stats.zero_()
+            self.curriculum_pacing[list(PACING_COUNTS)] = 0.0
+            self.curriculum_pacing[PACING_STEPS] = 0.0
+            self.curriculum_pacing[PACING_OPEN] = 1.0
+
+    def advance_curriculum(self, stats: wp.array | torch.Tensor, pacing: wp.array | torch.Tensor):
+        """One pacing step of the curriculum rules on ``stats`` and ``pacing`` (e.g. summed over
+        training processes) instead of the env's own; they change as the in-step rule changes its own.
 
         Set ``advance_curriculum_in_step = False`` before the first :meth:`step` (the CUDA graph
         freezes it) so that only these calls move the curricula."""
         if isinstance(stats, torch.Tensor):
             stats = wp.from_torch(stats)
+        if isinstance(pacing, torch.Tensor):
+            pacing = wp.from_torch(pacing)
         with self._scoped_stream():
             advance_curricula(self.config.curriculum, rules=self._curriculum_rules, stats=stats,
-                              curriculum=self.curriculum_buf)
+                              curriculum=self.curriculum_buf, pacing=pacing)
 
     # --- one control step -----------------------------------------------------------
     def _scoped_stream(self):
@@ -258,12 +277,14 @@ class BimanualEnv:
     def _count_finished_episodes(self):
         """Add the episodes that ended this step to the statistics, then let the curricula advance."""
         ep, out = self.episode, self.outputs
-        for stats in (self.curriculum_stats_buf, self.episode_stats_buf):
-            accumulate_episode_stats(count_mask=out.count_finished, success=out.success,
-                                     num_objects=ep.num_objects, num_handovers=ep.num_handovers, stats=stats)
+        accumulate_episode_stats(count_mask=out.count_finished, success=out.success, num_objects=ep.num_objects,
+                                 num_handovers=ep.num_handovers, stats=self.episode_stats_buf)
+        count_cohort_episodes(done=out.done, count_mask=out.count_finished, success=out.success,
+                              num_objects=ep.num_objects, num_handovers=ep.num_handovers, in_cohort=self.in_cohort,
+                              stats=self.curriculum_stats_buf, pacing=self.curriculum_pacing_buf)
         if self.advance_curriculum_in_step:
             advance_curricula(self.config.curriculum, rules=self._curriculum_rules, stats=self.curriculum_stats_buf,
-                              curriculum=self.curriculum_buf)
+                              curriculum=self.curriculum_buf, pacing=self.curriculum_pacing_buf)
 
     def _reset_worlds(self, mask: wp.array):
         """Restart the masked worlds: new episode, layout, TCP targets, counters, observations."""
@@ -277,6 +298,10 @@ class BimanualEnv:
         clear_solver_warmstart(reset_mask=mask, qacc_warmstart=sim.solver.mjw_data.qacc_warmstart)
         begin_episodes(reset_mask=mask, joint_q=sim.state_0.joint_q, object_q_start=idx.object_q_start,
                        counters=self._counters)
+        admit_episodes(reset_mask=mask, joint_q=sim.state_0.joint_q, object_q_start=idx.object_q_start,
+                       object_active=sim.object_active, goals=ep.goals, num_objects=ep.num_objects,
+                       success_distance=self.config.task.success_distance, curriculum=self.curriculum_buf,
+                       in_cohort=self.in_cohort, pacing=self.curriculum_pacing_buf)
         self.ik.forward()
         self._update_tcp_motion(mask, update_unmasked=False)
         self._compute_observations(self.obs_buf)

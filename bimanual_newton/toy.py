@@ -29,6 +29,8 @@ from scenes import spaces
 from scenes.config import SceneConfig
 from scenes.layout import END_REASONS
 
+from kernels.curriculum import PACING_SIZE
+
 from .config import ActionConfig, CurriculumConfig, TaskConfig
 from .contract import Observation
 from .reward import compute_reward, goal_resting_height, sample_goals
@@ -112,6 +114,8 @@ class ToyEnv:
         self.truncated = z(n, dtype=torch.bool)
         self.curriculum = torch.tensor([cfg.table_gap, cfg.opposite_goal_prob, float(cfg.num_objects)], device=dev)
         self.curriculum_stats = z(k + 1, k + 1, 2)
+        self.curriculum_pacing = z(PACING_SIZE)
+        """As :attr:`BimanualEnv.curriculum_pacing`; the toy has no rule to pace (it stays zero)."""
         self.episode_stats = z(k + 1, k + 1, 2)
         """Success/episode counts per (objects, handovers) since :meth:`clear_episode_stats`."""
         self._obs = self._empty_obs()
@@ -152,7 +156,11 @@ class ToyEnv:
     advance_curriculum_in_step = False
     """The toy's task values are fixed (``ToyConfig``): it has no curriculum rule to run."""
 
-    def advance_curriculum(self, stats: torch.Tensor):
+    def restart_cohort(self):
+        """As :meth:`BimanualEnv.restart_cohort`: the window's statistics start empty."""
+        self.curriculum_stats.zero_()
+
+    def advance_curriculum(self, stats: torch.Tensor, pacing: torch.Tensor):
         """As :meth:`BimanualEnv.advance_curriculum`; the toy's values stay fixed, ``stats`` as given."""
 
     # --- dynamics -------------------------------------------------------------------

@@ -28,13 +28,15 @@ BINS = {"opposite": [(1, 0)], "gap": [(2, 1)], "objects": [(3, 0), (3, 1), (3, 2
 """(objects, handovers) bins each rule reads; the objects rule sums its successes over all three."""
 
 DEFAULT = CurriculumConfig()
-EXACT = CurriculumConfig(opposite_threshold=0.75, gap_threshold=0.25, objects_threshold=0.625, min_episodes=16)
+EXACT = CurriculumConfig(opposite_threshold=0.75, gap_threshold=0.25, objects_threshold=0.625, min_episodes=16,
+                         objects_next_min_episodes=0)
+"""``objects_next_min_episodes=0``: the floor rule alone (the larger count's gate: test_curriculum_pacing.py)."""
 
 
 def advance(config: CurriculumConfig, stats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     c = wp.array(START, dtype=wp.float32, device="cpu")
     s = wp.array(stats.astype(np.float32), dtype=wp.float32, device="cpu")
-    cur.advance_curriculum(rules=curriculum_rules(config), stats=s, curriculum=c)
+    cur.apply_curriculum_rules(rules=curriculum_rules(config), stats=s, curriculum=c)
     return c.numpy(), s.numpy()
 
 
@@ -100,7 +102,7 @@ def count_curriculum(count: float) -> wp.array:
 
 def advance_count(count: float, stats: np.ndarray) -> float:
     c = count_curriculum(count)
-    cur.advance_curriculum(rules=curriculum_rules(EXACT), stats=wp.array(stats, dtype=wp.float32, device="cpu"),
+    cur.apply_curriculum_rules(rules=curriculum_rules(EXACT), stats=wp.array(stats, dtype=wp.float32, device="cpu"),
                            curriculum=c)
     return float(c.numpy()[SLOT["objects"]])
 
@@ -126,12 +128,13 @@ def test_the_reference_rule_counts_an_empty_handover_bin_as_rate_0(count):
     """``objects_rule="reference"``: handover counts 0 and 1 all succeed, no 2-handover episode ran: the
     mean is 2/3 < 0.7 (default threshold), so the count stays; with the 2-handover bin filled as well it steps."""
     n = int(np.floor(count + 1e-4))
-    config = CurriculumConfig(min_episodes=EXACT.min_episodes, objects_rule="reference", objects_max_handovers=2)
+    config = CurriculumConfig(min_episodes=EXACT.min_episodes, objects_rule="reference", objects_max_handovers=2,
+                              objects_next_min_episodes=0)
     c = count_curriculum(count)
-    cur.advance_curriculum(rules=curriculum_rules(config), curriculum=c,
+    cur.apply_curriculum_rules(rules=curriculum_rules(config), curriculum=c,
                            stats=wp.array(count_stats(n, handovers=(0, 1)), dtype=wp.float32, device="cpu"))
     assert float(c.numpy()[2]) == pytest.approx(count, abs=1e-6)
-    cur.advance_curriculum(rules=curriculum_rules(config), curriculum=c,
+    cur.apply_curriculum_rules(rules=curriculum_rules(config), curriculum=c,
                            stats=wp.array(count_stats(n), dtype=wp.float32, device="cpu"))
     assert float(c.numpy()[2]) == pytest.approx(count + config.objects_step, abs=1e-5)
 
@@ -141,8 +144,8 @@ def test_the_capped_rule_skips_an_empty_handover_bin(count):
     """The default rule (``objects_rule="capped"``): the same statistics step the count at once, an
     empty bin weighing nothing."""
     n = int(np.floor(count + 1e-4))
-    config = CurriculumConfig(min_episodes=EXACT.min_episodes)
+    config = CurriculumConfig(min_episodes=EXACT.min_episodes, objects_next_min_episodes=0)
     c = count_curriculum(count)
-    cur.advance_curriculum(rules=curriculum_rules(config), curriculum=c,
+    cur.apply_curriculum_rules(rules=curriculum_rules(config), curriculum=c,
                            stats=wp.array(count_stats(n, handovers=(0, 1)), dtype=wp.float32, device="cpu"))
     assert float(c.numpy()[2]) == pytest.approx(count + config.objects_step, abs=1e-5)

@@ -447,11 +447,20 @@ def test_clear_solver_warmstart():
 
 
 # --- curriculum ------------------------------------------------------------------------
+RULE_FIELDS = dict(min_episodes=200, objects_next_min_episodes=0)
+"""The rules on one statistic as decided (``apply_curriculum_rules``): 200 episodes per rule, no gate of
+the larger count (the cohorts and that gate: test_curriculum_pacing.py)."""
+
+
 def _advance(curriculum, stats, config=None):
     c = wp.array(curriculum, dtype=wp.float32, device="cpu")
     s = wp.array(stats.astype(np.float32), dtype=wp.float32, device="cpu")
-    config = config or CurriculumConfig()
-    advance_curricula(config, rules=curriculum_rules(config), stats=s, curriculum=c)
+    config = replace(config or CurriculumConfig(), **RULE_FIELDS)
+    if config.mode == "success":
+        cur.apply_curriculum_rules(rules=curriculum_rules(config), stats=s, curriculum=c)
+    else:  # a complete cohort: the rules would decide now, were they not held
+        pacing = wp.zeros(cur.PACING_SIZE, dtype=wp.float32, device="cpu")
+        advance_curricula(config, rules=curriculum_rules(config), stats=s, curriculum=c, pacing=pacing)
     return c.numpy(), s.numpy()
 
 
@@ -470,8 +479,9 @@ def test_init_curriculum():
     ({(1, 0): (141, 200)}, (0, 0.3, 0)),  # 0.705 > 0.7 with 200 episodes: opposite 0.2 -> 0.5
     ({(1, 0): (139, 200)}, None),  # 0.695: below the threshold
     ({(1, 0): (190, 199)}, None),  # one episode short of min_episodes
-    ({(2, 1): (61, 200)}, (0.05, 0, 0)),  # 0.305 > 0.3: gap 0.10 -> 0.15
-    ({(2, 1): (59, 200)}, None),
+    ({(1, 1): (61, 200)}, (0.05, 0, 0)),  # 1 block: 1-handover 0.305 > 0.3: gap 0.10 -> 0.15
+    ({(1, 1): (59, 200)}, None),
+    ({(2, 1): (200, 200)}, None),  # below 2 blocks the 2-block bin does not move the gap
     ({(1, 0): (199, 200), (2, 1): (199, 200)}, (0, 0.3, 0)),  # both ready: only opposite, first
 ])
 def test_advance_rules(bins, expected_change):

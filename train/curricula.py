@@ -4,27 +4,30 @@ training env, or the training env), :func:`held_curricula` holds its curricula s
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import torch
 
-FROZEN_EPISODES = -1.0e9
-"""Episode counts written into the curriculum statistics while held: no rule reaches its minimum
-episode count, so no curriculum value moves (and no window is zeroed) however many episodes end."""
+from kernels.curriculum import PACING_HOLD
+
+SIDE_ENV_SEED_OFFSET = 7919
+"""The side env's seed is the training env's plus this."""
 
 
 @contextmanager
 def held_curricula(env, values: dict[int, float] | None = None) -> Iterator[None]:
     """Inside: ``env.curriculum`` at its current values (``values``: {slot: value} written over
-    them, e.g. a fixed evaluation task) and frozen, so every reset draws from the same task; on the
-    way out ``curriculum``, ``curriculum_stats`` and ``episode_stats`` are put back as they were."""
-    kept = (env.episode_stats, env.curriculum_stats, env.curriculum)
+    them, e.g. a fixed evaluation task) and frozen (the pacing's hold flag: no window closes, no
+    episode joins a cohort, no rule fires), so every reset draws from the same task; on the way out
+    ``curriculum``, ``curriculum_stats``, ``curriculum_pacing`` and ``episode_stats`` are put back as they were."""
+    kept = (env.episode_stats, env.curriculum_stats, env.curriculum, env.curriculum_pacing)
     saved = [t.clone() for t in kept]
     with torch.no_grad():
         for slot, value in (values or {}).items():
             env.curriculum[slot] = value
-        env.curriculum_stats[..., 1] = FROZEN_EPISODES
+        env.curriculum_pacing[PACING_HOLD] = 1.0
     try:
         yield
     finally:
@@ -49,8 +52,9 @@ class OutsideEnv:
             return self.training_env
         env = self.training_env
         if self._env is None:
-            try:
-                self._env = type(env)(env.num_envs, str(env.torch_device), env.config)
+            try:  # its own seed: its episodes are not the training worlds' first ones
+                config = dataclasses.replace(env.config, seed=env.config.seed + SIDE_ENV_SEED_OFFSET)
+                self._env = type(env)(env.num_envs, str(env.torch_device), config)
             except RuntimeError as e:  # e.g. out of device memory: a long run goes on without it
                 reason = str(e).splitlines()[0] if str(e) else type(e).__name__
                 print(f"warning: no side env for evaluation and demos ({reason}); they step the training env, "
@@ -61,7 +65,12 @@ class OutsideEnv:
             self._env.curriculum.copy_(env.curriculum)
         return self._env
 
+    @property
+    def stepped_training_env(self) -> bool:
+        """Whether evaluation and demos step the training env (whose worlds must then restart)."""
+        return not self.side_env
+
     def restart_if_stepped(self, obs):
         """After evaluation or demo collection: a fresh start of every training world when they ran
         in the training env (its worlds were reset), else the training observation as it was."""
-        return self.training_env.reset() if self._env is None else obs
+        return self.training_env.reset() if self.stepped_training_env else obs

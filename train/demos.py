@@ -17,13 +17,23 @@ from collections.abc import Callable
 
 import torch
 
+from kernels.curriculum import COUNT_EPS, CURRICULUM_OBJECTS
+
 from .curricula import held_curricula
 from .replay import ReplayBuffer, ReplayConfig
 
 
+COLLECTIONS_KEPT = 2
+"""The demo ring holds this many of the longest collections (one time limit at the final count):
+collections at smaller counts are shorter, so it keeps more of them (at 1 block of 8, 16)."""
+
+
 def demo_replay(transitions: int, env, device) -> ReplayBuffer:
-    """A replay ring that holds ``transitions`` demo transitions of ``env``'s worlds (whole steps)."""
-    steps = demo_steps(transitions, env.num_envs)
+    """A replay ring for the demos of ``env``'s worlds: :data:`COLLECTIONS_KEPT` collections of the
+    most steps one can take (``transitions`` or the longest time limit, ``env.max_episode_length``).
+    Rows are drawn uniformly, so the recent collections weigh as the steps they hold: the ring keeps
+    the counts up to the current one, newest first (at 4096 worlds x 8 slots, 1,600 rows: ~11 GB)."""
+    steps = COLLECTIONS_KEPT * max(demo_steps(max(transitions, 0), env.num_envs), env.max_episode_length)
     return ReplayBuffer(ReplayConfig(capacity=steps * env.num_envs, max_rows=max(steps, 2)), env.num_envs,
                         env.max_objects, device)
 
@@ -31,6 +41,21 @@ def demo_replay(transitions: int, env, device) -> ReplayBuffer:
 def demo_steps(transitions: int, num_envs: int) -> int:
     """Env steps of every world that store at least ``transitions`` transitions."""
     return max(1, math.ceil(transitions / num_envs))
+
+
+def time_limit_now(env) -> int:
+    """Control steps an episode may last at ``env``'s current object count (its fractional part
+    rounds up: the larger episodes must be able to finish)."""
+    task = env.config.task
+    count = float(env.curriculum[CURRICULUM_OBJECTS])
+    slots = env.max_objects if task.time_limit_per_slot else max(1, math.ceil(count - COUNT_EPS))
+    return task.steps_per_object * slots
+
+
+def demo_collection_steps(transitions: int, env) -> int:
+    """Env steps one collection runs: enough for ``transitions`` (-1: none asked) and at least one
+    time limit at the current count, so the expert's episodes there can finish."""
+    return max(demo_steps(max(transitions, 0), env.num_envs), time_limit_now(env))
 
 
 def expert_for(env) -> Callable:
@@ -56,17 +81,16 @@ def expert_for(env) -> Callable:
 
 
 @torch.no_grad()
-def collect_demos(env, replay: ReplayBuffer, expert: Callable, transitions: int,
+def collect_demos(env, replay: ReplayBuffer, expert: Callable, steps: int,
                   cut: ReplayBuffer | None = None) -> int:
-    """Reset every world and store ``transitions`` (rounded up to whole steps of all worlds) of the
-    expert into ``replay``; returns the env steps taken. The curricula hold still while it runs and
+    """Reset every world and store ``steps`` env steps of every world of the expert into ``replay``
+    (:func:`demo_collection_steps`); returns ``steps``. The curricula hold still while it runs and
     come back with their statistics afterwards (:func:`train.curricula.held_curricula`), so demo
     episodes count for nothing; ``cut`` (the online replay) has its running episodes ended first, as
     the reset cuts them. The caller resets the env before training on."""
     if cut is not None:
         cut.end_episodes()
     replay.end_episodes()
-    steps = demo_steps(transitions, env.num_envs)
     with held_curricula(env):
         obs = env.reset()
         expert.reset()

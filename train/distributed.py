@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from kernels.curriculum import PACING_COUNTS
+
 
 @dataclass(frozen=True)
 class Distributed:
@@ -87,21 +89,37 @@ def learner_tensors(agent) -> list[torch.Tensor]:
 class CurriculumSync:
     """The curricula of several ranks advancing together: each rank's env only counts its episodes
     (``advance_curriculum_in_step`` off); after every env step :meth:`sync` adds every rank's new
-    episodes to :attr:`stats` and advances the curricula on those sums, the same on every rank."""
+    cohort episodes to :attr:`stats` and :attr:`pacing`, advances the curricula on those sums, the
+    same on every rank, and hands the window's state back to each env (whose resets admit by it)."""
 
     def __init__(self, env, distributed: Distributed):
         self.env, self.distributed = env, distributed
         env.advance_curriculum_in_step = False
-        self._counted = env.curriculum_stats.clone()  # the env's counts at the last sync
-        self.stats = torch.zeros_like(self._counted)
+        self.stats = torch.zeros_like(env.curriculum_stats)
         """The statistics the curricula advance on: every rank's episodes summed (checkpointed)."""
+        self.pacing = env.curriculum_pacing.clone()
+        """The cohort window on those sums: counts summed over the ranks, the rule's state shared."""
+        self._counts = list(PACING_COUNTS)
+        self.restart()
+
+    def restart(self):
+        """A new window for every rank (after each rank's env restarted its cohort, e.g. at a full reset)."""
+        self.stats.zero_()
+        self.pacing.copy_(self.env.curriculum_pacing)
+        self._counted = self.env.curriculum_stats.clone()  # the env's counts at the last sync
+        self._counted_pacing = self.env.curriculum_pacing.clone()
 
     def sync(self):
-        local = self.env.curriculum_stats
-        new = local - self._counted
+        local, pacing = self.env.curriculum_stats, self.env.curriculum_pacing
+        new = torch.cat([(local - self._counted).reshape(-1), (pacing - self._counted_pacing)[self._counts]])
+        self.distributed.sum_(new)
+        self.stats += new[: local.numel()].view_as(local)
+        self.pacing[self._counts] += new[local.numel():]
         self._counted.copy_(local)
-        self.stats += self.distributed.sum_(new)
-        self.env.advance_curriculum(self.stats)
+        self.env.advance_curriculum(self.stats, self.pacing)
+        state = [i for i in range(pacing.numel()) if i not in self._counts]
+        pacing[state] = self.pacing[state]
+        self._counted_pacing.copy_(pacing)
 
 
 def torchrun_world_size() -> int:

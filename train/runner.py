@@ -30,10 +30,11 @@ from dataclasses import dataclass
 import torch
 
 from bimanual_newton.contract import VecEnv
+from kernels.curriculum import PACING_CHANGES
 
 from .checkpoint import check_resumable, provenance, read_checkpoint
 from .curricula import OutsideEnv
-from .demos import collect_demos, demo_replay, expert_for
+from .demos import collect_demos, demo_collection_steps, demo_replay, expert_for
 from .distributed import CurriculumSync, Distributed, learner_tensors
 from .evaluation.periodic import PeriodicEvaluation, fixed_task
 from .logger import Logger
@@ -93,14 +94,18 @@ class TrainConfig:
     """Periodic evaluation at this table gap [m] (negative: the gap curriculum's current value)."""
     eval_opposite: float = -1.0
     """Periodic evaluation at this opposite-goal probability (negative: the curriculum's current value)."""
-    demos: int = 0
+    demos: int = -1
     """Expert demonstrations (:mod:`train.demos`): before training (and after every resume) the
-    scripted expert stores at least this many transitions, in the training env at the current
-    curricula, into a demo replay of that size; ``SACConfig.demo_fraction`` of every batch comes
-    from it. 0: none (the paper's from-scratch recipe)."""
+    scripted expert stores at least this many transitions at the current curricula into a demo
+    replay, running until its episodes at the current count can finish (one time limit); with
+    ``demo_follow`` again at every curriculum change. ``SACConfig.demo_fraction`` of every batch
+    comes from it. -1 (default): one time limit of every world per collection (at 4096 worlds and
+    1 block 409,600 transitions); 0: none (the paper's from-scratch recipe)."""
+    demo_follow: bool = True
+    """With demos: top the demo replay up at the new values whenever a curriculum value changes (the
+    curricula held still meanwhile); the ring keeps the last collections (:func:`train.demos.demo_replay`)."""
     demo_refresh: int = 0
-    """With ``demos``: collect them again every this many iterations (the oldest replaced), so the
-    demonstrations follow the curricula as they move (0: once)."""
+    """With demos: also collect them every this many iterations (the oldest replaced; 0: never)."""
     side_env: bool = True
     """Evaluate and collect demonstrations in a second env of the training env's class, size and
     config (built on first use, at the training curricula), so the training worlds never restart
@@ -124,8 +129,10 @@ class TrainConfig:
         for name in ("num_envs", "steps_per_iteration", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.demos < -1:
+            raise ValueError(f"TrainConfig.demos must be >= 0, or -1 for one time limit of every world, got {self.demos}")
         for name in ("max_minutes", "max_iterations", "updates_per_iteration", "warmup_steps", "checkpoint_minutes",
-                     "torch_threads", "eval_every", "max_nonfinite_streak", "demos", "demo_refresh"):
+                     "torch_threads", "eval_every", "max_nonfinite_streak", "demo_refresh"):
             if not 0 <= getattr(self, name) < math.inf:
                 raise ValueError(f"TrainConfig.{name} must be >= 0 and finite, got {getattr(self, name)}")
         if not 0 <= self.eval_objects <= 8:
@@ -180,6 +187,8 @@ class Runner:
         self.curriculum_stats = self.curriculum_sync.stats if d.active else env.curriculum_stats
         """The statistics the curricula advance on: the env's own window, or under several ranks
         their sum (:class:`~train.distributed.CurriculumSync`), while the env only counts episodes."""
+        self.curriculum_pacing = self.curriculum_sync.pacing if d.active else env.curriculum_pacing
+        """The cohort window those statistics belong to (``kernels.curriculum.PACING_*``), likewise."""
         self.iteration = self.env_steps = 0
         self.train_seconds = 0.0
         self.first_losses: dict[str, float] | None = None
@@ -194,8 +203,9 @@ class Runner:
         iteration, None) when it overlapped them."""
         self._collect_stream = (torch.cuda.Stream(device=self.device)
                                 if train.overlap_collection and self.device.type == "cuda" else None)
-        self.demos = demo_replay(train.demos, env, self.device) if train.demos > 0 else None
+        self.demos = demo_replay(train.demos, env, self.device) if train.demos != 0 else None
         """The demo replay (``TrainConfig.demos``; None: none)."""
+        self._changes_seen = 0.0  # curriculum changes (PACING_CHANGES) the demo replay has followed
         self._expert = None
         self.outside = OutsideEnv(env, train.side_env)
         """Where evaluation and demo collection step (``TrainConfig.side_env``)."""
@@ -217,12 +227,11 @@ class Runner:
         if d.is_main:
             os.makedirs(cfg.log_dir, exist_ok=True)
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        obs = self.env.reset()  # before the clock: the first reset may compile the env's kernels
+        obs = self._reset_env()  # before the clock: the first reset may compile the env's kernels
         d.broadcast_(learner_tensors(self.agent))  # one starting point on every rank (a resume included)
         start = last_log = last_ckpt = time.perf_counter()
         if self.demos is not None:  # a resumed run refills them too; their time is training time
-            self.collect_demos()
-            obs = self.outside.restart_if_stepped(obs)
+            obs = self.collect_demos(obs)
         base_seconds, log_steps, log_updates = self.train_seconds, self.env_steps, self.agent.updates
         losses, scalars = {}, {}
         try:
@@ -245,15 +254,15 @@ class Runner:
                     if timed:
                         self.phase_seconds = (t1 - t0, self._sync_time() - t1)
                 self.iteration += 1
-                if self.demos is not None and cfg.demo_refresh > 0 and self.iteration % cfg.demo_refresh == 0:
-                    self.collect_demos()
-                    obs = self.outside.restart_if_stepped(obs)
+                if self.demos is not None and (cfg.demo_refresh > 0 and self.iteration % cfg.demo_refresh == 0
+                                               or cfg.demo_follow and self._curricula_changed()):
+                    obs = self.collect_demos(obs)
                 if self.evaluation.due(self.iteration):
                     eval_start = time.perf_counter()
                     table = self.evaluation.evaluate()
                     if self.evaluation.keep_best(table, self.iteration):
                         self.save(os.path.join(cfg.log_dir, BEST_NAME))
-                    obs = self.outside.restart_if_stepped(obs)
+                    obs = self._restart_if_stepped(obs)
                     start += time.perf_counter() - eval_start  # evaluation is not training time
                     last_log += time.perf_counter() - eval_start
                 now = time.perf_counter()
@@ -336,14 +345,32 @@ class Runner:
         """One learner update from the replay (the algorithm makes its own batch: :meth:`SAC.update`)."""
         return self.agent.update(self.replay, self.generator, slots=self.slots, demos=self.demos)
 
-    def collect_demos(self) -> int:
-        """Fill the demo replay with the expert (:func:`train.demos.collect_demos`) in the outside
-        env; env steps taken. Then :meth:`OutsideEnv.restart_if_stepped`."""
+    def collect_demos(self, obs):
+        """Top the demo replay up with the expert (:func:`train.demos.collect_demos`) in the outside
+        env at the current curricula, for ``TrainConfig.demos`` transitions or one time limit at the
+        current count, whichever is longer; the next observation (:meth:`OutsideEnv.restart_if_stepped`)."""
         env = self.outside.get()
         if self._expert is None:
             self._expert = expert_for(env)
-        return collect_demos(env, self.demos, self._expert, self.train.demos,
-                             cut=self.replay if env is self.env else None)
+        collect_demos(env, self.demos, self._expert, demo_collection_steps(self.train.demos, env),
+                      cut=self.replay if env is self.env else None)
+        self._changes_seen = float(self.curriculum_pacing[PACING_CHANGES])
+        return self._restart_if_stepped(obs)
+
+    def _curricula_changed(self) -> bool:
+        """Whether a curriculum value changed since the demo replay last followed (one host read)."""
+        return float(self.curriculum_pacing[PACING_CHANGES]) != self._changes_seen
+
+    def _reset_env(self):
+        """A full reset of the training env; the curricula's cohort restarts with its worlds."""
+        obs = self.env.reset()
+        if self.curriculum_sync is not None:
+            self.curriculum_sync.restart()
+        return obs
+
+    def _restart_if_stepped(self, obs):
+        """After evaluation or demo collection: :meth:`OutsideEnv.restart_if_stepped`, the cohort with it."""
+        return self._reset_env() if self.outside.stepped_training_env else obs
 
     def updates_due(self) -> int:
         """This iteration's updates: ``updates_per_iteration`` scaled by the replay's fill until it
@@ -416,6 +443,7 @@ class Runner:
             "counters": {"iteration": self.iteration, "env_steps": self.env_steps, "train_seconds": self.train_seconds},
             "curriculum": self.env.curriculum.detach().cpu().clone(),
             "curriculum_stats": self.curriculum_stats.detach().cpu().clone(),
+            "curriculum_pacing": self.curriculum_pacing.detach().cpu().clone(),
             "rng": {"torch": torch.get_rng_state(), "cuda": cuda, "generator": self.generator.get_state()},
             "configs": {k: dataclasses.asdict(v) for k, v in self.configs.items()},
             "replay": "not saved: refilled after a resume",
@@ -465,6 +493,9 @@ class Runner:
         with torch.no_grad():
             self.env.curriculum.copy_(state["curriculum"])
             self.curriculum_stats.copy_(state["curriculum_stats"])
+            if "curriculum_pacing" in state:  # older checkpoints: a fresh window
+                self.curriculum_pacing.copy_(state["curriculum_pacing"])
+        self._changes_seen = float(self.curriculum_pacing[PACING_CHANGES])
         torch.set_rng_state(state["rng"]["torch"])
         if state["rng"]["cuda"] is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])

@@ -99,6 +99,10 @@ class SACConfig:
     demo_fraction: float = 0.5
     """With a demo replay (``TrainConfig.demos``): this share of every batch's rows comes from it
     (``round(fraction x batch_size)`` rows exactly), the rest from the online replay."""
+    demo_relabel_fraction: float | None = None
+    """Share of the demo rows given hindsight goals (None: ``RelabelConfig.fraction``, as the online
+    rows). Relabelling an expert's rows trades its successes (terminal rows) for other goals: at 0.8,
+    1.9 % of demo rows are terminal before relabelling and 0.4 % after."""
 
     def __post_init__(self):
         for name, lo, hi in (("lr", 1e-7, 1.0), ("gamma", 0.0, 1.0), ("tau", 0.0, 1.0),
@@ -121,6 +125,9 @@ class SACConfig:
                              "inside update_mode 'cuda_graph'")
         if not 0.0 <= self.demo_fraction <= 1.0:
             raise ValueError(f"SACConfig.demo_fraction must be in [0, 1], got {self.demo_fraction}")
+        if self.demo_relabel_fraction is not None and not 0.0 <= self.demo_relabel_fraction <= 1.0:
+            raise ValueError(f"SACConfig.demo_relabel_fraction must be in [0, 1] or None, got "
+                             f"{self.demo_relabel_fraction}")
         for name in ("batch_size", "actor_every", "n_step"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SACConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -370,16 +377,20 @@ class SAC:
         batch = self._part(replay, self.config.batch_size - n_demo, generator)
         if n_demo == 0:
             return batch
-        return concat_batches(batch, self._part(demos, n_demo, generator))
+        demo_relabel = self.relabel_config
+        if self.config.demo_relabel_fraction is not None:
+            demo_relabel = dataclasses.replace(demo_relabel, fraction=self.config.demo_relabel_fraction)
+        return concat_batches(batch, self._part(demos, n_demo, generator, demo_relabel))
 
     def demo_rows(self) -> int:
         """Rows of each batch drawn from the demo replay (when there is one)."""
         return round(self.config.demo_fraction * self.config.batch_size)
 
-    def _part(self, replay: ReplayBuffer, rows: int, generator: torch.Generator | None) -> Batch:
+    def _part(self, replay: ReplayBuffer, rows: int, generator: torch.Generator | None,
+              relabel_config: RelabelConfig | None = None) -> Batch:
         cfg = self.config
         batch = replay.sample(rows, generator)
-        batch = relabel(batch, replay, self.relabel_config, self.task, self.scene, generator)
+        batch = relabel(batch, replay, relabel_config or self.relabel_config, self.task, self.scene, generator)
         return n_step(batch, replay, cfg.n_step, cfg.gamma, self.task)
 
     def update(self, replay: ReplayBuffer, generator: torch.Generator | None = None,
