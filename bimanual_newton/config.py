@@ -379,7 +379,7 @@ class CurriculumConfig:
     cohort_steps: int = 10
     """Env steps a window admits new episodes, at least."""
     cohort_episodes: int = 200
-    """Episodes a cohort admits, at least (summed over ranks): with fewer worlds than
+    """Episodes at floor(count) blocks a cohort admits, at least (summed over ranks): with fewer worlds than
     ``cohort_episodes`` / ``cohort_steps`` episode ends per step the window stays open longer."""
     cohort_max_steps: int = 200
     """A window closes after this many steps even without ``objects_next_min_episodes``."""

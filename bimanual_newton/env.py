@@ -299,9 +299,8 @@ class BimanualEnv:
         begin_episodes(reset_mask=mask, joint_q=sim.state_0.joint_q, object_q_start=idx.object_q_start,
                        counters=self._counters)
         admit_episodes(reset_mask=mask, joint_q=sim.state_0.joint_q, object_q_start=idx.object_q_start,
-                       object_active=sim.object_active, goals=ep.goals, num_objects=ep.num_objects,
-                       success_distance=self.config.task.success_distance, curriculum=self.curriculum_buf,
-                       in_cohort=self.in_cohort, pacing=self.curriculum_pacing_buf)
+                       blocks=self._blocks, success_distance=self.config.task.success_distance,
+                       curriculum=self.curriculum_buf, in_cohort=self.in_cohort, pacing=self.curriculum_pacing_buf)
         self.ik.forward()
         self._update_tcp_motion(mask, update_unmasked=False)
         self._compute_observations(self.obs_buf)

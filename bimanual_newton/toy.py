@@ -27,9 +27,7 @@ import torch
 
 from scenes import spaces
 from scenes.config import SceneConfig
-from scenes.layout import END_REASONS
-
-from kernels.curriculum import PACING_SIZE
+from scenes.layout import END_REASONS, PACING_SLOTS
 
 from .config import ActionConfig, CurriculumConfig, TaskConfig
 from .contract import Observation
@@ -114,7 +112,7 @@ class ToyEnv:
         self.truncated = z(n, dtype=torch.bool)
         self.curriculum = torch.tensor([cfg.table_gap, cfg.opposite_goal_prob, float(cfg.num_objects)], device=dev)
         self.curriculum_stats = z(k + 1, k + 1, 2)
-        self.curriculum_pacing = z(PACING_SIZE)
+        self.curriculum_pacing = z(len(PACING_SLOTS))
         """As :attr:`BimanualEnv.curriculum_pacing`; the toy has no rule to pace (it stays zero)."""
         self.episode_stats = z(k + 1, k + 1, 2)
         """Success/episode counts per (objects, handovers) since :meth:`clear_episode_stats`."""

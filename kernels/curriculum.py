@@ -2,8 +2,8 @@
 
 A rule decides on a *cohort*: the episodes begun in a window that opens right after the last
 decision and stays open for at least ``cohort_steps`` env steps and until ``cohort_episodes``
-episodes (and, at a fractional object count, ``objects_next_min_episodes`` of the larger count)
-have begun. The decision waits until every one of them has ended, so short successes ending
+episodes at floor(count) blocks (and, at a fractional count, ``objects_next_min_episodes`` of the
+larger count) have begun, or for ``cohort_max_steps``. The decision waits until every one of them has ended, so short successes ending
 first bias nothing, and episodes begun before a change are never read. Episodes that start with
 every block at its goal are not admitted (their success is chance). The pacing is in env steps,
 so it does not change with the world count once a window admits ``cohort_episodes`` within
@@ -29,27 +29,33 @@ from typing import Any
 
 import warp as wp
 
-CURRICULUM_GAP = wp.constant(0)
-CURRICULUM_OPPOSITE = wp.constant(1)
-CURRICULUM_OBJECTS = wp.constant(2)
-CURRICULUM_NAMES = ("table_gap", "opposite_goal_prob", "object_count")
-"""Name of each curriculum slot (index = slot)."""
+from scenes.layout import CURRICULUM_SLOTS, OBJECT_COUNT_EPS, PACING, PACING_COUNTED, PACING_SLOTS
 
-PACING_HOLD = wp.constant(0)  # 1: no window closes and no rule fires (evaluation, demo collection)
-PACING_OPEN = wp.constant(1)  # 1: new episodes join the cohort
-PACING_STEPS = wp.constant(2)  # env steps since the window opened
-PACING_ADMITTED = wp.constant(3)  # episodes in the cohort
-PACING_LARGER = wp.constant(4)  # of those, with more blocks than floor(object count)
-PACING_ENDED = wp.constant(5)  # of those, ended (counted in ``stats``)
-PACING_DECISIONS = wp.constant(6)  # decisions made (a rule fired or not)
-PACING_CHANGES = wp.constant(7)  # decisions that changed a value
-PACING_SIZE = 8
-PACING_NAMES = ("hold", "open", "steps", "admitted", "larger", "ended", "decisions", "changes")
-PACING_COUNTS = (3, 4, 5)
+from .task import BlockGoals
+
+CURRICULUM_NAMES = CURRICULUM_SLOTS
+"""Name of each curriculum slot (index = slot)."""
+CURRICULUM_GAP = wp.constant(CURRICULUM_SLOTS.index("table_gap"))
+CURRICULUM_OPPOSITE = wp.constant(CURRICULUM_SLOTS.index("opposite_goal_prob"))
+CURRICULUM_OBJECTS = wp.constant(CURRICULUM_SLOTS.index("object_count"))
+
+PACING_NAMES = PACING_SLOTS
+PACING_SIZE = len(PACING_SLOTS)
+PACING_HOLD = wp.constant(PACING["hold"])  # 1: no window closes and no rule fires (evaluation, demo collection)
+PACING_OPEN = wp.constant(PACING["open"])  # 1: new episodes join the cohort
+PACING_STEPS = wp.constant(PACING["steps"])  # env steps since the window opened
+PACING_ADMITTED = wp.constant(PACING["admitted"])  # episodes in the cohort
+PACING_LARGER = wp.constant(PACING["larger"])  # of those, with more blocks than floor(object count)
+PACING_ENDED = wp.constant(PACING["ended"])  # of those, ended (counted in ``stats``)
+PACING_DECISIONS = wp.constant(PACING["decisions"])  # decisions made (a rule fired or not)
+PACING_CHANGES = wp.constant(PACING["changes"])  # decisions that changed a value
+PACING_COUNTS = tuple(PACING[name] for name in PACING_COUNTED)
 """Slots that count this process's episodes (summed over ranks); the others are the rule's state."""
 
-COUNT_EPS = 1.0e-4
-"""Tolerance on the object count: 2.00001 counts as 2 (float sums of the step)."""
+COUNT_EPS = OBJECT_COUNT_EPS
+LARGER_MIN_FRACTION = 0.05
+"""A count's fractional part below this is whole for the gate of the larger count (the 0.501 steps
+leave 3.002, 4.004, ...: 1 episode in 500 with another block is no cohort to wait for)."""
 
 
 @wp.func
@@ -91,9 +97,7 @@ def admit_episodes_kernel(
     reset_mask: wp.array[wp.int32],  # (N,) 1: this world begins an episode now
     joint_q: wp.array[wp.float32],
     object_q_start: wp.array2d[wp.int32],  # (N, K)
-    object_active: wp.array2d[wp.int32],  # (N, K)
-    goals: wp.array2d[wp.vec3],  # (N, K)
-    num_objects: wp.array[wp.int32],  # (N,) of the new episode
+    blocks: BlockGoals,  # of the new episode
     success_distance: float,
     curriculum: wp.array[wp.float32],
     # outputs
@@ -107,17 +111,17 @@ def admit_episodes_kernel(
         return
     at_goal = bool(True)
     for k in range(object_q_start.shape[1]):
-        if object_active[w, k] != 0:
+        if blocks.object_active[w, k] != 0:
             q0 = object_q_start[w, k]
             p = wp.vec3(joint_q[q0 + 0], joint_q[q0 + 1], joint_q[q0 + 2])
-            if wp.length(p - goals[w, k]) > success_distance:
+            if wp.length(p - blocks.goals[w, k]) > success_distance:
                 at_goal = False
     joins = pacing[PACING_OPEN] != 0.0 and pacing[PACING_HOLD] == 0.0 and not at_goal
     in_cohort[w] = wp.where(joins, 1, 0)
     if joins:
         wp.atomic_add(pacing, PACING_ADMITTED, 1.0)
         whole = int(wp.floor(curriculum[CURRICULUM_OBJECTS] + COUNT_EPS))
-        if num_objects[w] > whole:
+        if blocks.num_objects[w] > whole:
             wp.atomic_add(pacing, PACING_LARGER, 1.0)
 
 
@@ -240,11 +244,12 @@ def count_success(r: CurriculumRules, n: int, stats: wp.array3d[wp.float32]) -> 
 def larger_count_ready(r: CurriculumRules, objects: float, stats: wp.array3d[wp.float32]) -> bool:
     """At a fractional count n + f (f > 0) the (n + 1)-block episodes of the cohort must number
     ``objects_next_min_episodes`` and succeed more often than ``objects_next_threshold`` x f, so the
-    count climbs only as fast as the policy follows it; a whole count needs nothing, and neither does
+    count climbs only as fast as the policy follows it; a whole count (f < ``LARGER_MIN_FRACTION``)
+    needs nothing, and neither does
     any count with ``objects_next_min_episodes`` 0 (the gate off)."""
     n = whole_objects(objects)
     fraction = objects - float(n)
-    if r.objects_next_min_episodes <= 0.0 or fraction <= COUNT_EPS or n + 1 > stats.shape[0] - 1:
+    if r.objects_next_min_episodes <= 0.0 or fraction < LARGER_MIN_FRACTION or n + 1 > stats.shape[0] - 1:
         return True
     larger = count_success(r, n + 1, stats)
     return larger[1] >= r.objects_next_min_episodes and larger[0] > r.objects_next_threshold * fraction + RATE_EPS
@@ -342,7 +347,7 @@ def advance_curriculum_kernel(
     pacing: wp.array[wp.float32],  # (PACING_SIZE,)
 ):
     """One thread, once per env step: count the step; close an open window once it has run
-    ``cohort_steps`` steps and admitted ``cohort_episodes`` episodes (at a fractional count also
+    ``cohort_steps`` steps and admitted ``cohort_episodes`` episodes at floor(count) blocks (at a fractional count also
     ``objects_next_min_episodes`` of the larger count, or ``cohort_max_steps`` steps have passed);
     once every episode of a closed window has ended, decide (:func:`apply_rules`), then zero the
     statistics and open the next window."""
@@ -352,9 +357,10 @@ def advance_curriculum_kernel(
     pacing[PACING_STEPS] = steps
     if pacing[PACING_OPEN] != 0.0:
         objects = curriculum[CURRICULUM_OBJECTS]
-        fractional = objects - float(whole_objects(objects)) > COUNT_EPS and objects < r.objects_final - COUNT_EPS
+        fractional = objects - float(whole_objects(objects)) >= LARGER_MIN_FRACTION and objects < r.objects_final
         larger_short = fractional and pacing[PACING_LARGER] < r.objects_next_min_episodes
-        if steps >= r.cohort_max_steps or (steps >= r.cohort_steps and pacing[PACING_ADMITTED] >= r.cohort_episodes
+        at_whole = pacing[PACING_ADMITTED] - pacing[PACING_LARGER]  # the count rule's own bins need them
+        if steps >= r.cohort_max_steps or (steps >= r.cohort_steps and at_whole >= r.cohort_episodes
                                            and not larger_short):
             pacing[PACING_OPEN] = 0.0
         return
@@ -381,13 +387,12 @@ def accumulate_episode_stats(
               inputs=[count_mask, success, num_objects, num_handovers], outputs=[stats])
 
 
-def admit_episodes(*, reset_mask: wp.array, joint_q: wp.array, object_q_start: wp.array, object_active: wp.array,
-                   goals: wp.array, num_objects: wp.array, success_distance: float, curriculum: wp.array,
-                   in_cohort: wp.array, pacing: wp.array):
+def admit_episodes(*, reset_mask: wp.array, joint_q: wp.array, object_q_start: wp.array, blocks: BlockGoals,
+                   success_distance: float, curriculum: wp.array, in_cohort: wp.array, pacing: wp.array):
     """Tag the episodes that begin in ``reset_mask`` as the cohort's while its window is open."""
     wp.launch(admit_episodes_kernel, dim=reset_mask.shape[0], device=pacing.device,
-              inputs=[reset_mask, joint_q, object_q_start, object_active, goals, num_objects, success_distance,
-                      curriculum], outputs=[in_cohort, pacing])
+              inputs=[reset_mask, joint_q, object_q_start, blocks, success_distance, curriculum],
+              outputs=[in_cohort, pacing])
 
 
 def count_cohort_episodes(*, done: wp.array, count_mask: wp.array, success: wp.array, num_objects: wp.array,

@@ -26,3 +26,18 @@ def resting_height(object_size: tuple[float, float, float]) -> float:
 END_REASONS = ("running", "success", "time limit", "idle", "block fell", "pad hit table", "non-finite state")
 """Why an episode ended, by the code in ``info["end_reason"]`` (0: still running). ``kernels.task``
 writes these codes (``END_*``, each the index of its name here: ``tests/test_layers.py``)."""
+
+
+CURRICULUM_SLOTS = ("table_gap", "opposite_goal_prob", "object_count")
+"""The env's ``curriculum`` array by slot (``kernels.curriculum.CURRICULUM_*``, each the index of its name here)."""
+OBJECT_COUNT_EPS = 1.0e-4
+"""Tolerance on the object count: 2.00001 counts as 2 (float sums of the step)."""
+PACING_SLOTS = ("hold", "open", "steps", "admitted", "larger", "ended", "decisions", "changes")
+"""The curricula's cohort window, the env's ``curriculum_pacing`` by slot (``kernels.curriculum.PACING_*``):
+hold (1: nothing moves), open (1: new episodes join the cohort), steps (env steps since the window
+opened), admitted (episodes in the cohort), larger (of those, with more blocks than floor(count)),
+ended (of those, ended and counted), decisions (made), changes (decisions that moved a value)."""
+PACING = {name: slot for slot, name in enumerate(PACING_SLOTS)}
+"""Slot of each pacing name."""
+PACING_COUNTED = ("admitted", "larger", "ended")
+"""Pacing slots that count one process's episodes (summed over ranks); the others are the rule's state."""

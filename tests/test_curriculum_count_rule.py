@@ -3,7 +3,7 @@
 Episodes come from the reset kernel (``kernels.reset``, 256 worlds per reset, default task, opposite-goal
 probability 0.8, gap 0.30) at the count the curriculum holds; their (blocks, handovers) go through the
 env's own statistics and rule (``kernels.curriculum.accumulate_episode_stats``,
-``bimanual_newton.curriculum.advance_curricula``) after every batch, as the env does at every reset step.
+``kernels.curriculum.apply_curriculum_rules``) after every batch: each batch decides as one cohort.
 Gap and opposite-goal probability sit at their finals, so only the count rule can fire.
 
 - A perfect policy (every episode a success) climbs from 2 to 8 blocks, each value within one batch
@@ -22,7 +22,7 @@ import warp as wp
 
 import kernels.curriculum as cur
 from bimanual_newton.config import CurriculumConfig
-from bimanual_newton.curriculum import advance_curricula, curriculum_rules
+from bimanual_newton.curriculum import curriculum_rules
 
 from .test_reset_curriculum import K, N, SCENE, Harness
 
@@ -63,7 +63,7 @@ def feed(harness, config: CurriculumConfig, count: float, policy, batches: int, 
         n, h = r["num_objects"], r["num_handovers"]
         cur.accumulate_episode_stats(count_mask=arr(np.ones(N)), success=arr(policy(n, h)), num_objects=arr(n),
                                      num_handovers=arr(h), stats=stats)
-        advance_curricula(config, rules=rules, stats=stats, curriculum=curriculum)
+        cur.apply_curriculum_rules(rules=rules, stats=stats, curriculum=curriculum)
         visited[-1] = (visited[-1][0], visited[-1][1] + 1)
         new = float(curriculum.numpy()[2])
         if new != value:

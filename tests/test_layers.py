@@ -343,6 +343,19 @@ def test_end_reasons_have_one_meaning():
     assert {name: END_REASONS.index(name) for name in codes} == {name: int(code) for name, code in codes.items()}
 
 
+def test_curriculum_slots_have_one_meaning():
+    """The kernels' curriculum and pacing slots are the indices of their names in ``scenes.layout``."""
+    import kernels.curriculum as cur
+    from scenes.layout import CURRICULUM_SLOTS, PACING_SLOTS
+
+    for slot, name in enumerate(CURRICULUM_SLOTS):
+        assert int(getattr(cur, "CURRICULUM_" + {"table_gap": "GAP", "opposite_goal_prob": "OPPOSITE",
+                                                 "object_count": "OBJECTS"}[name])) == slot
+    for slot, name in enumerate(PACING_SLOTS):
+        assert int(getattr(cur, f"PACING_{name.upper()}")) == slot
+    assert cur.PACING_SIZE == len(PACING_SLOTS)
+
+
 def test_both_envs_satisfy_the_contract():
     """The sim env and the toy env have every member the runner and the evaluation use, with the
     curriculum and statistics as torch tensors (no Warp array at the learner's call sites)."""

@@ -60,10 +60,10 @@ def test_demos_are_what_the_expert_did_and_move_no_curriculum(sim_env):
     replay = demo_replay(16, env, "cpu")
     recording = Recording(env)
     try:
-        steps = collect_demos(env, replay, recording, 16)
+        steps = collect_demos(env, replay, recording, 8)
     finally:
         del env.step
-    assert steps == 8 and replay.added == 8 and len(replay) == 16
+    assert steps == 8 and replay.added == 8 and len(replay) == 16 and replay.rows >= 8
     for t, b in zip((env.curriculum, env.curriculum_stats, env.episode_stats), before):
         assert torch.equal(t, b), "collection changed the curricula or their statistics"
     assert all(torch.equal(c, before[0]) for c in recording.curricula), "a curriculum moved during collection"

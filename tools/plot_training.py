@@ -39,16 +39,20 @@ from bimanual_newton.cli import ArgumentParser
 
 SERIES_NAMES = {"success/all": "training (stochastic policy)", "eval/success": "evaluation (deterministic)",
                 "blocks/rearranged": "blocks rearranged", "success/local": "local only (0 handovers)",
-                "success/handover": "with handovers (>= 1)"}
+                "success/handover": "with handovers (>= 1)", "eval/n1_h1": "evaluation, 1-block handover",
+                "perf/slots": "token slots the learner runs"}
 
 PANELS = (
     ("blocks rearranged vs env steps", "steps", ("blocks/rearranged",)),
     ("success: local-only vs handover tasks", "steps", ("success/local", "success/handover")),
     ("success vs env steps", "steps", ("success/all", "eval/success")),
-    ("success vs training minutes", "minutes", ("success/all", "eval/success")),
+    ("success vs training minutes", "minutes", ("success/all", "eval/success", "eval/n1_h1")),
+    ("curricula vs training minutes", "minutes", ("curriculum/table_gap", "curriculum/opposite_goal_prob",
+                                                  "curriculum/object_count")),
+    ("throughput vs env steps", "steps", ("perf/env_steps_per_s", "perf/updates_per_s")),
+    ("learner slots vs training minutes", "minutes", ("perf/slots",)),
     ("curricula vs env steps", "steps", ("curriculum/table_gap", "curriculum/opposite_goal_prob",
                                          "curriculum/object_count")),
-    ("throughput vs env steps", "steps", ("perf/env_steps_per_s", "perf/updates_per_s")),
 )
 """(axes title, x axis, tags drawn) per panel, in reading order."""
 
@@ -188,7 +192,7 @@ def build_figure(runs: list[Scalars], groups: list[str]):
 
     runs = [{**scalars, **derived_scalars(scalars)} for scalars in runs]
     names = list(dict.fromkeys(groups))
-    fig, axes = plt.subplots(2, 3, figsize=(17, 8.5))
+    fig, axes = plt.subplots(2, 4, figsize=(22, 8.5))
     for ax, (title, x_kind, tags) in zip(axes.flat, PANELS):
         for colour, group in enumerate(names):
             members = [s for s, g in zip(runs, groups) if g == group]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 import os
 import pickle
 import re
@@ -37,13 +38,18 @@ class CheckpointError(ValueError):
 
 
 def load_checkpoint_file(path: str, device="cpu") -> dict:
-    """The dict saved at ``path``, read with ``torch.load(weights_only=True)``: tensors and plain
+    """The dict saved at ``path`` (a file, or a portable checkpoint's manifest or folder:
+    :mod:`train.portable`), read with ``torch.load(weights_only=True)``: tensors and plain
     data only, so a shared checkpoint cannot run code on load. :class:`CheckpointError` (one line)
     for a missing file, one that is no checkpoint, and one whose pickle asks for anything else."""
-    if not os.path.isfile(path):
+    from .portable import manifest_path, read_portable  # a portable checkpoint: its parts joined
+
+    manifest = manifest_path(path)
+    if manifest is None and not os.path.isfile(path):
         raise CheckpointError(f"checkpoint {path}: no such file")
+    source = io.BytesIO(read_portable(manifest)) if manifest else path
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        state = torch.load(source, map_location=device, weights_only=True)
     except pickle.UnpicklingError as e:
         found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
         if found:

@@ -10,7 +10,7 @@ from contextlib import contextmanager
 
 import torch
 
-from kernels.curriculum import PACING_HOLD
+from scenes.layout import PACING
 
 SIDE_ENV_SEED_OFFSET = 7919
 """The side env's seed is the training env's plus this."""
@@ -27,7 +27,7 @@ def held_curricula(env, values: dict[int, float] | None = None) -> Iterator[None
     with torch.no_grad():
         for slot, value in (values or {}).items():
             env.curriculum[slot] = value
-        env.curriculum_pacing[PACING_HOLD] = 1.0
+        env.curriculum_pacing[PACING["hold"]] = 1.0
     try:
         yield
     finally:

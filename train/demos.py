@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import torch
 
-from kernels.curriculum import COUNT_EPS, CURRICULUM_OBJECTS
+from scenes.layout import CURRICULUM_SLOTS, OBJECT_COUNT_EPS
 
 from .curricula import held_curricula
 from .replay import ReplayBuffer, ReplayConfig
@@ -47,8 +47,8 @@ def time_limit_now(env) -> int:
     """Control steps an episode may last at ``env``'s current object count (its fractional part
     rounds up: the larger episodes must be able to finish)."""
     task = env.config.task
-    count = float(env.curriculum[CURRICULUM_OBJECTS])
-    slots = env.max_objects if task.time_limit_per_slot else max(1, math.ceil(count - COUNT_EPS))
+    count = float(env.curriculum[CURRICULUM_SLOTS.index("object_count")])
+    slots = env.max_objects if task.time_limit_per_slot else max(1, math.ceil(count - OBJECT_COUNT_EPS))
     return task.steps_per_object * slots
 
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-from kernels.curriculum import PACING_COUNTS
+from scenes.layout import PACING, PACING_COUNTED
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ class CurriculumSync:
         """The statistics the curricula advance on: every rank's episodes summed (checkpointed)."""
         self.pacing = env.curriculum_pacing.clone()
         """The cohort window on those sums: counts summed over the ranks, the rule's state shared."""
-        self._counts = list(PACING_COUNTS)
+        self._counts = [PACING[name] for name in PACING_COUNTED]
         self.restart()
 
     def restart(self):

@@ -14,6 +14,7 @@ import torch
 
 from bimanual_newton.config import finger_force_limit
 from bimanual_newton.contract import VecEnv
+from scenes.layout import PACING
 
 from .distributed import Distributed
 from .metrics import MetricsWriter
@@ -63,6 +64,9 @@ class Logger:
             scalars[f"success/n{n}_h{h}"] = float(stats[n, h, 0] / stats[n, h, 1])
         for key, value in self.env.curriculum_values.items():  # one device read per log
             scalars[f"curriculum/{key}"] = value
+        pacing = self.env.curriculum_pacing.tolist()
+        scalars["curriculum/decisions"] = pacing[PACING["decisions"]]
+        scalars["curriculum/changes"] = pacing[PACING["changes"]]
         scalars.update({"perf/env_steps_per_s": steps_per_s, "perf/updates_per_s": updates_per_s,
                         "perf/replay_ratio": self.replay_ratio, "perf/slots": float(slots)})
         scalars.update(phase_scalars(phase_seconds))
@@ -101,7 +105,8 @@ class Logger:
         if "eval/success" in s:
             line += f" | eval {s['eval/success']:.3f}"
         line += (f" | gap {s['curriculum/table_gap']:.2f} opp {s['curriculum/opposite_goal_prob']:.2f}"
-                 f" obj {s['curriculum/object_count']:.2f}")
+                 f" obj {s['curriculum/object_count']:.2f} ({s['curriculum/changes']:.0f}/"
+                 f"{s['curriculum/decisions']:.0f} decisions moved)")
         line += f" | q {s['q/mean']:.2f} alpha {s['alpha']:.4f}" if "q/mean" in s else " | no update yet"
         if "perf/overlapped_ms_per_iteration" in s:
             line += f" | env beside learner {s['perf/overlapped_ms_per_iteration']:.1f} ms"

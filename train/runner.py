@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from bimanual_newton.contract import VecEnv
-from kernels.curriculum import PACING_CHANGES
+from scenes.layout import PACING
 
 from .checkpoint import check_resumable, provenance, read_checkpoint
 from .curricula import OutsideEnv
@@ -354,12 +354,12 @@ class Runner:
             self._expert = expert_for(env)
         collect_demos(env, self.demos, self._expert, demo_collection_steps(self.train.demos, env),
                       cut=self.replay if env is self.env else None)
-        self._changes_seen = float(self.curriculum_pacing[PACING_CHANGES])
+        self._changes_seen = float(self.curriculum_pacing[PACING["changes"]])
         return self._restart_if_stepped(obs)
 
     def _curricula_changed(self) -> bool:
         """Whether a curriculum value changed since the demo replay last followed (one host read)."""
-        return float(self.curriculum_pacing[PACING_CHANGES]) != self._changes_seen
+        return float(self.curriculum_pacing[PACING["changes"]]) != self._changes_seen
 
     def _reset_env(self):
         """A full reset of the training env; the curricula's cohort restarts with its worlds."""
@@ -495,7 +495,7 @@ class Runner:
             self.curriculum_stats.copy_(state["curriculum_stats"])
             if "curriculum_pacing" in state:  # older checkpoints: a fresh window
                 self.curriculum_pacing.copy_(state["curriculum_pacing"])
-        self._changes_seen = float(self.curriculum_pacing[PACING_CHANGES])
+        self._changes_seen = float(self.curriculum_pacing[PACING["changes"]])
         torch.set_rng_state(state["rng"]["torch"])
         if state["rng"]["cuda"] is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])
