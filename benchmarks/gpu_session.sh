@@ -161,6 +161,16 @@ if [ "$mode" = "train_bg" ]; then
     ${SAC_ARGS:-} > /tmp/sac.log 2>&1 < /dev/null &
   sleep ${WATCH_S:-60}; grep -v "^Module" /tmp/sac.log | tail -20
 fi
+if [ "$mode" = "climb_finish" ]; then
+  # Issue 35: after train_bg's run ended: Table II of best.pt at 1-2 blocks (gap 0.30, 1024 episodes per stratum),
+  # the curves, and the run's portable checkpoint (parts <= 15 MiB) under $OUT for a later session's --resume.
+  timeout ${EVAL_S:-300} python -m train.evaluate /tmp/sac/best.pt --device cuda --num-envs 4096 --episodes 1024 \
+    --gap 0.30 --objects 1,2 --max-minutes ${EVAL_MINUTES:-4} --out /tmp/eval 2>&1 | grep -v "^Module" | tail -25
+  [ -f /tmp/eval/table2.md ] && cp /tmp/eval/table2.md "$OUT/table2.md"
+  python -m train.portable /tmp/sac/checkpoint.pt "$OUT/portable" 2>&1 | tail -2
+  cp /tmp/sac.log "$OUT/sac.log"; cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"
+  python -m tools.plot_training /tmp/sac --out "$OUT/sac_curves.png" 2>&1 | tail -1
+fi
 if [ "$mode" = "watch" ]; then
   # Issue 27: wait WATCH_S seconds (the machine stays held), then the training log and metrics under $OUT.
   sleep ${WATCH_S:-540}; grep -v "^Module" /tmp/sac.log | tail -${WATCH_LINES:-30}

@@ -448,10 +448,14 @@ def test_eval_opposite_fixes_the_opposite_goal_probability_of_the_evaluation(tmp
 
 @pytest.mark.parametrize("refresh, collections", [(2, 1 + 2), (0, 1)])
 def test_demo_refresh_collects_the_demos_again_every_k_iterations(tmp_path, refresh, collections):
-    """5 iterations, demos 16 (two steps of 8 worlds): collected before training and, with
-    demo_refresh 2, again after iterations 2 and 4."""
+    """5 iterations, demos 16 (two steps of 8 worlds, less than the toy's 25-step time limit, so each
+    collection runs 25 steps): collected before training and, with demo_refresh 2, again after
+    iterations 2 and 4."""
+    from train.demos import demo_collection_steps
+
     runner = toy_runner(tmp_path, 5, demos=16, demo_refresh=refresh)
     calls = count_calls(runner, "collect_demos")
     runner.run()
     assert len(calls) == collections
-    assert runner.demos.added == 2 * collections
+    assert demo_collection_steps(16, runner.env) == runner.env.max_episode_length == 25
+    assert runner.demos.added == 25 * collections

@@ -130,11 +130,13 @@ def test_each_part_is_relabelled_from_its_own_replay_by_the_same_rule():
 
 
 def test_a_resumed_run_refills_its_demos(tmp_path):
+    """Demos 40 on 8 toy worlds: each collection runs the toy's 25-step time limit (more than the 5
+    steps 40 transitions need), before training and again after the resume (the ring starts empty)."""
     first = tiny_toy_runner(tmp_path / "run", 3)
     first.train = type(first.train)(**{**first.train.__dict__, "demos": 40})
     first.demos = demo_replay(40, first.env, "cpu")
     first.run()
-    assert len(first.demos) == 40
+    assert len(first.demos) == 8 * 25
     stats_before = first.env.episode_stats.clone()
     resumed = tiny_toy_runner(tmp_path / "run", 5)
     resumed.train = type(resumed.train)(**{**resumed.train.__dict__, "demos": 40})
@@ -142,5 +144,66 @@ def test_a_resumed_run_refills_its_demos(tmp_path):
     resumed.load(str(tmp_path / "run" / "checkpoint.pt"))
     assert len(resumed.demos) == 0
     resumed.run()
-    assert resumed.iteration == 5 and len(resumed.demos) == 40 and resumed.demos.added == 5
+    assert resumed.iteration == 5 and len(resumed.demos) == 8 * 25 and resumed.demos.added == 25
     assert stats_before.shape == resumed.env.episode_stats.shape
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("follow", [True, False])
+def test_after_a_count_change_the_next_demo_batch_holds_rows_of_the_new_count(tmp_path, follow):
+    """Two CPU worlds of up to 2 blocks (3 steps per block). The run starts at 1 block (the first
+    collection runs one time limit: 3 steps); after its first iteration the count becomes 2 as a
+    decision of the rule writes it. With ``demo_follow`` the demo replay is topped up at 2 blocks
+    (6 steps: the 2-block time limit) and the next demo batch holds 2-block rows; without, none."""
+    from bimanual_newton.config import SceneConfig
+    from scenes.layout import PACING
+    from train.replay import ReplayConfig
+    from train.runner import Runner, TrainConfig
+
+    cfg = EnvConfig(task=TaskConfig(steps_per_object=3), scene=SceneConfig(max_objects=2),
+                    curriculum=CurriculumConfig(objects_final=2.0, mode="fixed"), seed=5)
+    env = make_env(2, device="cpu", config=cfg)
+    agent = SAC(SACConfig(batch_size=64, demo_fraction=0.5), NetworkConfig(width=16, heads=2, layers=1,
+                                                                            feedforward=16, head_hidden=16), "cpu",
+                task=cfg.task, scene=cfg.scene)
+    replay = ReplayBuffer(ReplayConfig(capacity=256), 2, 2, "cpu")
+    train = TrainConfig(num_envs=2, max_iterations=3, warmup_steps=1, update_ramp=0.0, updates_per_iteration=1,
+                        log_every=50, side_env=False, demo_follow=follow, log_dir=str(tmp_path / "run"))
+    runner = Runner(env, agent, replay, train)
+    steps = []
+    collect = runner.collect_demos
+
+    def counted(obs):
+        before = runner.demos.added
+        obs = collect(obs)
+        steps.append(runner.demos.added - before)
+        return obs
+
+    runner.collect_demos = counted
+    learn = runner.learn
+
+    def learn_then_change():
+        losses = learn()
+        if runner.iteration == 0:  # what a decision of the count rule writes
+            env.curriculum[2] = 2.0
+            env.curriculum_pacing[PACING["changes"]] += 1.0
+        return losses
+
+    runner.learn = learn_then_change
+    runner.run()
+    assert steps == ([3, 6] if follow else [3]), steps
+    blocks = agent.make_batch(replay, torch.Generator().manual_seed(0), runner.demos).mask[-agent.demo_rows():].sum(-1)
+    assert bool((blocks == 2).any()) == follow and bool((blocks == 1).any()), blocks.unique()
+
+
+def test_demo_rows_have_their_own_relabel_fraction():
+    """``demo_relabel_fraction`` 0: no demo row relabelled, the online rows still at 0.8 (1000 rows each)."""
+    online, demos = replay_at(0.3), replay_at(-0.3)
+    for fraction, expected in ((0.0, 0.0), (None, 0.8), (1.0, 1.0)):
+        agent = SAC(SACConfig(batch_size=2000, demo_fraction=0.5, demo_relabel_fraction=fraction),
+                    NetworkConfig(width=16, heads=2, layers=1), "cpu", relabel=RelabelConfig(mode="future", fraction=0.8))
+        relabelled = agent.make_batch(online, torch.Generator().manual_seed(2), demos).relabelled
+        assert abs(float(relabelled[1000:].float().mean()) - expected) < 0.07, fraction
+        assert abs(float(relabelled[:1000].float().mean()) - 0.8) < 0.07
+    with pytest.raises(ValueError, match="demo_relabel_fraction must be in"):
+        SACConfig(demo_relabel_fraction=1.5)

@@ -8,6 +8,8 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+from scenes.layout import PACING
+
 from tests.distributed_worker import run_rank
 from tests.toy_runs import tiny_toy_runner
 
@@ -81,17 +83,21 @@ def test_the_sim_env_advances_its_curricula_on_given_statistics_only_when_told()
     opposite = env.curriculum_values["opposite_goal_prob"]
     own = torch.zeros(tuple(env.curriculum_stats.shape))
     own[1, 0] = torch.tensor([190.0, 200.0])  # 1 object, 0 handovers: 0.95 > the 0.7 threshold
-    env.curriculum_stats.copy_(own)
     env.reset()
+    env.curriculum_stats.copy_(own)
+    env.curriculum_pacing.zero_()  # the env's own cohort complete: its rule would decide now
     env.step(torch.zeros(2, 8))
     assert env.curriculum_values["opposite_goal_prob"] == opposite
     assert (env.curriculum_stats.cpu().numpy()[1, 0] >= [190.0, 200.0]).all()  # counted, not consumed
-    summed = torch.zeros_like(own)
+    summed, pacing = torch.zeros_like(own), torch.zeros(tuple(env.curriculum_pacing.shape))  # a complete cohort
     summed[1, 0] = torch.tensor([100.0, 200.0])  # 0.5: below the threshold
-    env.advance_curriculum(summed)
+    env.advance_curriculum(summed, pacing)
     assert env.curriculum_values["opposite_goal_prob"] == opposite
+    assert summed.sum() == 0.0 and pacing[PACING["open"]] == 1.0  # decided: the next window opened
     summed[1, 0] = torch.tensor([150.0, 200.0])  # 0.75: above
-    env.advance_curriculum(summed)
+    pacing.zero_()
+    env.advance_curriculum(summed, pacing)
     step = env.config.curriculum.opposite_step
     assert env.curriculum_values["opposite_goal_prob"] == pytest.approx(opposite + step)
+    assert pacing[PACING["changes"]] == 1.0
     assert summed.sum() == 0.0  # a new window starts on the statistics that fired

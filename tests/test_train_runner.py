@@ -227,13 +227,13 @@ def test_resume_restores_every_piece_of_learner_state(tmp_path):
     and the update counter each change them when not restored."""
     import copy
 
-    first = tiny_runner(tmp_path, "--max-iterations", "3", name="first")
+    first = tiny_runner(tmp_path, "--max-iterations", "3", "--demos", "0", name="first")
     first.run()  # saves checkpoint.pt at the end
     replay = copy.deepcopy(first.replay)
     path = tmp_path / "first" / "checkpoint.pt"
     uninterrupted = [{k: float(v) for k, v in first.update().items()} for _ in range(2)]
 
-    resumed = tiny_runner(tmp_path, "--seed", "5", name="second")
+    resumed = tiny_runner(tmp_path, "--seed", "5", "--demos", "0", name="second")
     assert not torch.equal(next(resumed.agent.policy.parameters()), next(first.agent.policy.parameters()))
     resumed.load(str(path))
     resumed.replay = replay
@@ -272,6 +272,20 @@ def test_the_progress_line_says_what_has_not_happened_yet(tmp_path, capsys):
     runner.run()
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert re.search(r"success \d\.\d{3} \(\d+ ep\)", line) and re.search(r"\| q -?\d+\.\d\d alpha \d\.\d{4}", line), line
+
+
+def test_the_side_env_draws_its_own_episodes(tmp_path):
+    """The side env's seed is the training env's plus ``SIDE_ENV_SEED_OFFSET``: its first reset is not the
+    training worlds' first episodes (with the same seed every block and goal would repeat)."""
+    from train.curricula import SIDE_ENV_SEED_OFFSET
+
+    runner, env = scripted_eval_runner(tmp_path, side_env=True)
+    side = runner.outside.get()
+    assert side.config.seed == env.config.seed + SIDE_ENV_SEED_OFFSET
+    first = env.reset().tokens.clone()
+    assert not torch.equal(side.reset().tokens, first)
+    twin = type(env)(env.num_envs, "cpu", env.config)  # the same seed: the same first episodes
+    assert torch.equal(twin.reset().tokens, first)
 
 
 def test_a_side_env_that_cannot_be_built_falls_back_to_the_training_env(tmp_path, capsys):

@@ -343,7 +343,8 @@ class Runner:
 
     def update(self) -> dict[str, torch.Tensor]:
         """One learner update from the replay (the algorithm makes its own batch: :meth:`SAC.update`)."""
-        return self.agent.update(self.replay, self.generator, slots=self.slots, demos=self.demos)
+        demos = self.demos if self.demos is not None and self.demos.added > 0 else None  # none collected yet
+        return self.agent.update(self.replay, self.generator, slots=self.slots, demos=demos)
 
     def collect_demos(self, obs):
         """Top the demo replay up with the expert (:func:`train.demos.collect_demos`) in the outside

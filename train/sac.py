@@ -274,10 +274,14 @@ class NonFiniteGuard:
 
 
 def concat_batches(first: Batch, second: Batch) -> Batch:
-    """The rows of ``first`` then ``second`` as one batch (a field None in both stays None)."""
+    """The rows of ``first`` then ``second`` as one batch (a field None in both stays None; a part
+    whose ``relabelled`` is None had none relabelled)."""
     values = {}
     for f in dataclasses.fields(Batch):
         a, b = getattr(first, f.name), getattr(second, f.name)
+        if f.name == "relabelled" and (a is None) != (b is None):
+            none = lambda part: torch.zeros(part.reward.shape[0], dtype=torch.bool, device=part.reward.device)  # noqa: E731
+            a, b = (none(first) if a is None else a), (none(second) if b is None else b)
         if (a is None) != (b is None):
             raise ValueError(f"concat_batches: {f.name} is set in one part only")
         values[f.name] = None if a is None else torch.cat((a, b))
