@@ -177,6 +177,8 @@ if [ "$mode" = "watch" ]; then
   cp /tmp/sac.log "$OUT/sac.log"; [ -f /tmp/sac/metrics.jsonl ] && cp /tmp/sac/metrics.jsonl "$OUT/sac_metrics.jsonl"
   # The curves now, while the machine is held (the last run's log did not survive the machine).
   [ -f /tmp/sac/metrics.jsonl ] && python -m tools.plot_training /tmp/sac --out "$OUT/sac_curves.png" 2>&1 | tail -1
+  # Issue 35: the latest checkpoint as a portable one (parts <= 15 MiB), in case the machine goes before the end.
+  [ -f /tmp/sac/checkpoint.pt ] && [ -n "${PORTABLE:-}" ] && python -m train.portable /tmp/sac/checkpoint.pt "$OUT/portable" 2>&1 | tail -1
   nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
 fi
 if [ "$mode" = "expert_curriculum" ]; then
