@@ -38,7 +38,7 @@ def test_parts_join_to_the_checkpoint_and_resume_with_the_pacing(saved, tmp_path
     for name in ("policy", "critic", "target_critic"):
         for key, value in original["agent"][name].items():
             assert torch.equal(joined["agent"][name][key], value), (name, key)
-    resumed = tiny_toy_runner(saved.parent, 5)
+    resumed = tiny_toy_runner(tmp_path / "resumed", 5)  # its own log dir: the fixture's checkpoint stays
     resumed.load(manifest)
     assert resumed.iteration == 3
     assert resumed.curriculum_pacing[PACING["decisions"]] == 7.0 and resumed.curriculum_pacing[PACING["changes"]] == 3.0
@@ -76,3 +76,32 @@ def test_the_command_line(saved, tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([str(saved), str(tmp_path / "u"), "--part-mib", "0"])
+
+
+def test_a_checkpoint_written_on_cuda_resumes_on_the_cpu(saved, tmp_path, capsys):
+    """A CUDA run's sampling generator state is 16 bytes (a CPU one's 5056): the resume says so and
+    starts this run's generator from its seed; everything else is restored (the H200 climb's
+    checkpoint resumed on the CPU failed on this before)."""
+    state = torch.load(saved, weights_only=True)
+    state["rng"]["generator"] = torch.zeros(16, dtype=torch.uint8)  # the size of a CUDA generator's state
+    torch.save(state, tmp_path / "from_cuda.pt")
+    resumed = tiny_toy_runner(tmp_path / "resumed", 5)
+    seeded = resumed.generator.get_state().clone()
+    resumed.load(str(tmp_path / "from_cuda.pt"))
+    assert "sampling generator is of another device kind" in capsys.readouterr().out
+    assert torch.equal(resumed.generator.get_state(), seeded) and resumed.iteration == 3
+
+
+def test_a_cuda_runs_capturable_adam_steps_on_the_cpu(saved, tmp_path):
+    """A CUDA run's Adam is capturable (its step count on the device); on the CPU that setting cannot
+    step, so a resume keeps this process's own setting (the optimiser state itself is loaded)."""
+    state = torch.load(saved, weights_only=True)
+    for name in ("actor_optimizer", "critic_optimizer", "alpha_optimizer"):
+        for group in state["agent"][name]["param_groups"]:
+            group["capturable"] = True
+    torch.save(state, tmp_path / "capturable.pt")
+    resumed = tiny_toy_runner(tmp_path / "resumed", 5)
+    resumed.load(str(tmp_path / "capturable.pt"))
+    assert all(not g["capturable"] for g in resumed.agent.critic_optimizer.param_groups)
+    resumed.run()  # its updates step Adam on the CPU
+    assert resumed.iteration == 5 and resumed.agent.updates > state["agent"]["updates"]

@@ -500,5 +500,10 @@ class Runner:
         torch.set_rng_state(state["rng"]["torch"])
         if state["rng"]["cuda"] is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])
-        self.generator.set_state(state["rng"]["generator"])
+        saved_generator = state["rng"]["generator"]
+        if saved_generator.numel() == self.generator.get_state().numel():
+            self.generator.set_state(saved_generator)
+        elif self.distributed.is_main:  # a CUDA generator's state cannot drive a CPU one, nor the reverse
+            print(f"resume: the checkpoint's sampling generator is of another device kind than {self.device.type}; "
+                  f"this run's starts from its seed (the networks, curricula and counters are restored)", flush=True)
         return state.get("provenance")

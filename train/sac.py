@@ -471,9 +471,12 @@ class SAC:
         self.target_critic.load_state_dict(state["target_critic"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        for name in ("actor_optimizer", "critic_optimizer", "alpha_optimizer"):
+            optimizer = getattr(self, name)
+            capturable = [group.get("capturable", False) for group in optimizer.param_groups]
+            optimizer.load_state_dict(state[name])
+            for group, flag in zip(optimizer.param_groups, capturable):  # a CUDA run's Adam was capturable
+                group["capturable"] = flag
         self.updates = int(state["updates"])
         self.guard.skipped.fill_(int(state.get("nonfinite_skipped", 0)))
         if self._graphed is not None:
