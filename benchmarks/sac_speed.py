@@ -40,6 +40,8 @@ VARIANTS = {
     "cuda_graph+fp32": GRAPH + ["--tf32", "off"],
     "cuda_graph+matmul": GRAPH + ["--attention", "matmul"],
     "cuda_graph+bf16+fused+matmul": GRAPH + ["--bf16", "--fused-adam", "--attention", "matmul"],
+    "cuda_graph+blocked": GRAPH + ["--attention", "blocked"],
+    "cuda_graph+bf16+fused+blocked": GRAPH + ["--bf16", "--fused-adam", "--attention", "blocked"],
     "cuda_graph+bf16": GRAPH + ["--bf16"],
     "cuda_graph+fused": GRAPH + ["--fused-adam"],
     "cuda_graph+bf16+fused": GRAPH + ["--bf16", "--fused-adam"],

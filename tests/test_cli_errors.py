@@ -73,7 +73,7 @@ CASES = {  # id: (argv, fragments the one line must hold; "{d}" is the files' fo
     "eval_objects_above_slots": (["--eval-objects", "9"], ["--eval-objects", "TrainConfig.eval_objects", "[0, 8]", "9"]),
     "eval_gap": (["--eval-gap", "2"], ["--eval-gap", "TrainConfig.eval_gap", "[0, 1]", "2.0"]),
     "eval_opposite": (["--eval-opposite", "1.5"], ["--eval-opposite", "eval_opposite", "1.5"]),
-    "demos_negative": (["--demos", "-1"], ["--demos", "TrainConfig.demos", ">= 0", "-1"]),
+    "demos_negative": (["--demos", "-2"], ["--demos", "TrainConfig.demos", ">= 0", "-2"]),
     "demo_fraction": (["--demo-fraction", "1.5"], ["--demo-fraction", "SACConfig.demo_fraction", "[0, 1]", "1.5"]),
     "tf32_value": (["--tf32", "maybe"], ["--tf32", "expected on or off", "'maybe'"]),
     "update_mode_choice": (["--update-mode", "graph"], ["--update-mode", "invalid choice", "'graph'"]),

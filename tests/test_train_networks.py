@@ -203,3 +203,63 @@ def test_a_resume_may_change_how_attention_is_computed_only():
     assert refused == [] and changed == ["network.attention 'auto' -> 'matmul'"]
     refused, _ = config_changes(saved, {"network": {"width": 128, "attention": "auto"}})
     assert refused == ["network.width 256 -> 128"]
+
+
+@pytest.mark.parametrize("slots", range(1, 9))
+def test_blocked_attention_equals_the_per_row_attention(slots):
+    """``attention="blocked"`` (groups of rows as one block-diagonal product per head) against today's
+    softmax by hand, on random masks with at least one active slot per row (some rows a single one)
+    and a batch of 48 rows: in fp32 the outputs (unit scale) and the input's gradients within 1e-5;
+    in fp64 every weight's gradient (a sum over 384 tokens, entries up to ~50) within 1e-9."""
+    torch.manual_seed(slots)
+    attend = torch.rand(48, slots) < 0.6
+    attend[torch.arange(48), torch.randint(0, slots, (48,))] = True  # >= 1 key per row
+    attend[:5] = False
+    attend[:5, 0] = True  # single active slot
+    x = torch.randn(48, slots, 64)
+    for dtype, tolerance in ((torch.float32, 1e-5), (torch.float64, 1e-9)):
+        results = []
+        for mode in ("matmul", "blocked"):
+            torch.manual_seed(100)
+            layer = MaskedSelfAttention(64, 4, mode).to(dtype)
+            xi = x.to(dtype).clone().requires_grad_(True)
+            y = layer(xi, attend)
+            (y * torch.linspace(-1, 1, y.numel(), dtype=dtype).view_as(y)).sum().backward()
+            results.append((y.detach(), xi.grad, [p.grad for p in layer.parameters()]))
+        (ya, ga, pa), (yb, gb, pb) = results
+        assert ya.abs().mean() > 0.1  # unit scale
+        assert (yb - ya).abs().max() <= tolerance and (gb - ga).abs().max() <= tolerance
+        if dtype == torch.float64:
+            for a, b in zip(pa, pb):
+                assert (b - a).abs().max() <= tolerance, (b - a).abs().max()
+
+
+def test_blocked_attention_keeps_rows_apart():
+    """A key of another row in the same group never reaches a query: changing row 1's tokens leaves
+    row 0's output unchanged (the block mask), and the group is the ~128-token one (16 rows of 8)."""
+    from train.networks import attention_group
+
+    assert attention_group(4096, 8) == 16 and attention_group(4096, 2) == 64 and attention_group(48, 8) == 16
+    assert attention_group(7, 8) == 7 and attention_group(13, 3) == 13 and attention_group(12, 5) == 12
+    layer = MaskedSelfAttention(32, 2, "blocked")
+    attend = torch.ones(16, 8, dtype=torch.bool)
+    x = torch.randn(16, 8, 32)
+    y = layer(x, attend)
+    x2 = x.clone()
+    x2[1] += 5.0
+    y2 = layer(x2, attend)
+    assert torch.equal(y[0], y2[0]) and not torch.allclose(y[1], y2[1])
+
+
+@pytest.mark.parametrize("symmetry", ["none", "both"])
+def test_blocked_networks_equal_the_default_ones(symmetry):
+    """Whole actor and critic with ``attention="blocked"``: the same outputs as by hand (1e-5), masks
+    with inactive slots included."""
+    outputs = {}
+    for mode in ("matmul", "blocked"):
+        torch.manual_seed(0)
+        policy, critic = build_networks(replace(SMALL, symmetry=symmetry, attention=mode))
+        tokens, mask, action = random_batch(3)
+        outputs[mode] = (policy(tokens, mask, deterministic=True)[0], *critic(tokens, mask, action))
+    for a, b in zip(outputs["matmul"], outputs["blocked"]):
+        assert (a - b).abs().max() <= 1e-5

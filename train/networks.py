@@ -24,7 +24,7 @@ from scenes.layout import NUM_ARMS
 
 
 SYMMETRY_MODES = ("none", "actor", "critic", "both")
-ATTENTION_MODES = ("auto", "sdpa", "matmul")
+ATTENTION_MODES = ("auto", "sdpa", "matmul", "blocked")
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,9 @@ class NetworkConfig:
     attention: str = "auto"
     """How attention is computed: auto (the softmax by hand at up to ``BY_HAND_SLOTS`` token slots, where
     it is the faster one on the CPU and on CUDA, fused ``scaled_dot_product_attention`` above), sdpa or
-    matmul (either one at every size). The same function: a speed choice."""
+    matmul (either one at every size), or blocked (:func:`blocked_attention`: groups of rows as one
+    ~128-token product per head, on the tensor cores, no copies of q, k, v; its GPU speed is owed). The
+    same function: a speed choice."""
     hide_partner: bool = False
     """Human-robot mode (paper Sec. IV-D): the actor sees its partner arm's state as zeros. Applied
     to each of the actor's passes after the mirror map, so in the shared actor's mirrored pass too
@@ -132,6 +134,51 @@ def attention_by_hand(mode: str, slots: int) -> bool:
     return mode == "matmul" or (mode == "auto" and slots <= BY_HAND_SLOTS)
 
 
+BLOCK_TOKENS = 128
+"""Tokens per group of :func:`blocked_attention` (a tensor-core tile's worth of rows)."""
+
+
+def block_bias(attend: torch.Tensor, group: int, dtype=torch.float32) -> torch.Tensor:
+    """(N / group, group K, group K) additive mask of :func:`blocked_attention`: 0 where query and
+    key are slots of the same row and the key may be attended to, -inf elsewhere."""
+    n, k = attend.shape
+    row = torch.arange(group * k, device=attend.device) // k
+    same_row = row[:, None] == row[None, :]
+    keys = attend.reshape(n // group, 1, group * k)
+    return torch.where(same_row & keys, 0.0, float("-inf")).to(dtype)
+
+
+def blocked_attention(qkv: torch.Tensor, bias: torch.Tensor, heads: int, out: nn.Linear) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d) + mask) v and the output projection, with the rows of a batch taken
+    ``group`` at a time: the group's tokens (group K of them, ~``BLOCK_TOKENS``) attend as one matrix
+    whose off-row blocks ``bias`` sets to -inf, so each head is two large batched GEMMs read straight
+    from the qkv layer's output (strided views, no copy), and the heads enter the output projection
+    as a sum of products instead of a concatenation. Exactly the per-row attention.
+
+    qkv (N, K, 3W) with N a multiple of ``group`` = bias.shape[1] / K; returns (N, K, W)."""
+    n, k, three_w = qkv.shape
+    w = three_w // 3
+    d = w // heads
+    tokens = bias.shape[1]
+    grouped = qkv.reshape(n * k // tokens, tokens, three_w)
+    y = out.bias.expand(n * k, w)
+    for h in range(heads):
+        q = grouped[..., h * d:(h + 1) * d]
+        key = grouped[..., w + h * d:w + (h + 1) * d]
+        v = grouped[..., 2 * w + h * d:2 * w + (h + 1) * d]
+        p = torch.baddbmm(bias, q, key.transpose(-2, -1), alpha=d ** -0.5).softmax(-1)
+        y = torch.addmm(y, (p @ v).reshape(n * k, d), out.weight[:, h * d:(h + 1) * d].t())
+    return y.view(n, k, w)
+
+
+def attention_group(rows: int, slots: int) -> int:
+    """Rows per group of :func:`blocked_attention`: ~``BLOCK_TOKENS`` tokens, dividing ``rows``."""
+    group = max(1, BLOCK_TOKENS // slots)
+    while rows % group:
+        group -= 1
+    return group
+
+
 class MaskedSelfAttention(nn.Module):
     """Multi-head self-attention whose keys are restricted to active slots."""
 
@@ -141,11 +188,15 @@ class MaskedSelfAttention(nn.Module):
         self.qkv = nn.Linear(width, 3 * width)
         self.out = nn.Linear(width, width)
 
-    def forward(self, x: torch.Tensor, attend: torch.Tensor) -> torch.Tensor:
-        """x (N, K, W); attend (N, K) bool, True for keys that may be attended to."""
+    def forward(self, x: torch.Tensor, attend: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """x (N, K, W); attend (N, K) bool, True for keys that may be attended to; ``bias``: the
+        ``blocked`` mode's mask (:func:`block_bias`), built once for all layers (None: here)."""
         n, k, w = x.shape
         if k == 1:  # softmax over one key (always attendable, see TokenEncoder) is 1: y = v
             return self.out(F.linear(x, self.qkv.weight[2 * w :], self.qkv.bias[2 * w :]))
+        if self.mode == "blocked":
+            bias = block_bias(attend, attention_group(n, k), x.dtype) if bias is None else bias
+            return blocked_attention(self.qkv(x), bias, self.heads, self.out)
         q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
         if attention_by_hand(self.mode, k):  # the same softmax(q k^T / sqrt(d)) v
             scores = (q @ key.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
@@ -164,8 +215,8 @@ class Block(nn.Module):
         self.attn = MaskedSelfAttention(width, heads, attention)
         self.ff = nn.Sequential(nn.Linear(width, feedforward), nn.ReLU(), nn.Linear(feedforward, width))
 
-    def forward(self, x: torch.Tensor, attend: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x), attend)
+    def forward(self, x: torch.Tensor, attend: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), attend, bias)
         return x + self.ff(self.norm2(x))
 
 
@@ -179,6 +230,7 @@ class TokenEncoder(nn.Module):
         if config.phasic and success_distance is None:
             raise ValueError("NetworkConfig.phasic needs the task's success_distance")
         self.pool, self.phasic, self.success_distance = pool, config.phasic, success_distance
+        self.attention = config.attention
         self.features = TokenFeatures(config, in_dim - spaces.TOKEN_DIM)
         self.embed = nn.Sequential(nn.Linear(self.features.out_dim, config.width), nn.ReLU())
         self.blocks = nn.ModuleList(Block(config.width, config.heads, config.feedforward, config.attention)
@@ -192,8 +244,11 @@ class TokenEncoder(nn.Module):
         # A world with no active slot (never made by the env) attends everywhere instead of NaN.
         attend = active | ~active.any(-1, keepdim=True)
         x = self.embed(self.features(tokens))
+        n, k = attend.shape
+        blocked = self.attention == "blocked" and k > 1
+        bias = block_bias(attend, attention_group(n, k), x.dtype) if blocked else None
         for block in self.blocks:
-            x = block(x, attend)
+            x = block(x, attend, bias)
         x = self.norm(x)
         keep = attend.unsqueeze(-1)
         if self.pool == "max":
