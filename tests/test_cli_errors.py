@@ -7,6 +7,7 @@ two subprocesses check the real exit status and stderr of ``python -m train.sac`
 from __future__ import annotations
 
 import os
+import pickle
 import subprocess
 import sys
 
@@ -35,6 +36,9 @@ def files(tmp_path_factory):
     data = open(good, "rb").read()
     (d / "truncated.pt").write_bytes(data[: len(data) // 2])
     (d / "garbage.pt").write_bytes(os.urandom(4096))
+    (d / "binary.yaml").write_bytes(bytes(range(128, 256)) * 4)
+    with open(d / "plain.pkl", "wb") as f:
+        pickle.dump({"agent": {}, "counters": {}}, f)
     return d
 
 
@@ -77,6 +81,14 @@ CASES = {  # id: (argv, fragments the one line must hold; "{d}" is the files' fo
     "demo_fraction": (["--demo-fraction", "1.5"], ["--demo-fraction", "SACConfig.demo_fraction", "[0, 1]", "1.5"]),
     "tf32_value": (["--tf32", "maybe"], ["--tf32", "expected on or off", "'maybe'"]),
     "update_mode_choice": (["--update-mode", "graph"], ["--update-mode", "invalid choice", "'graph'"]),
+    "log_dir_below_a_file": ([*TOY, "--log-dir", "{d}/tiny.yaml/run"], ["--log-dir", "tiny.yaml/run",
+                                                                         "cannot make the folder", "Not a directory"]),
+    "log_dir_in_proc": ([*TOY, "--log-dir", "/proc/forbidden/x"], ["--log-dir /proc/forbidden/x", "cannot make"]),
+    "config_binary": (["--config", "{d}/binary.yaml"], ["--config", "binary.yaml", "not a text YAML file",
+                                                        "0x80 at offset 0"]),
+    "checkpoint_plain_pickle": ([*TOY, "--resume", "{d}/plain.pkl"], ["plain.pkl", "plain pickle",
+                                                                      "not a weights-only torch checkpoint",
+                                                                      "not unpickled"]),
 }
 
 

@@ -48,6 +48,7 @@ def load_checkpoint_file(path: str, device="cpu") -> dict:
     if manifest is None and not os.path.isfile(path):
         raise CheckpointError(f"checkpoint {path}: no such file")
     source = io.BytesIO(read_portable(manifest)) if manifest else path
+    check_torch_format(path, source)
     try:
         state = torch.load(source, map_location=device, weights_only=True)
     except pickle.UnpicklingError as e:
@@ -64,6 +65,25 @@ def load_checkpoint_file(path: str, device="cpu") -> dict:
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint {path}: not a checkpoint (a {type(state).__name__}, not a dict)")
     return state
+
+
+ZIP_MAGIC = b"PK\x03\x04"
+"""How a ``torch.save`` file starts (a zip archive)."""
+LEGACY_MAGIC = pickle.dumps(torch.serialization.MAGIC_NUMBER, protocol=2)
+"""How a legacy (pre-zip) ``torch.save`` file starts: its magic number, pickled."""
+
+
+def check_torch_format(path: str, source) -> None:
+    """:class:`CheckpointError` for a plain pickle (``pickle.dump``, not ``torch.save``): a pickle
+    that is no torch checkpoint is never handed to the unpickler."""
+    if isinstance(source, io.BytesIO):
+        head = source.getvalue()[: len(LEGACY_MAGIC)]
+    else:
+        with open(source, "rb") as f:
+            head = f.read(len(LEGACY_MAGIC))
+    if head[:1] == b"\x80" and not head.startswith(ZIP_MAGIC) and head != LEGACY_MAGIC:
+        raise CheckpointError(f"checkpoint {path} is a plain pickle, not a weights-only torch checkpoint "
+                              f"(torch.save); not unpickled (a pickle could run code)")
 
 
 def read_checkpoint(path: str, device="cpu") -> dict:

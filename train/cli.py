@@ -130,6 +130,15 @@ def build_configs(args: argparse.Namespace, saved: dict | None = None) -> dict:
     return configs
 
 
+def make_log_dir(path: str):
+    """Make the run's log folder now, before anything is built: ValueError naming ``--log-dir`` and the
+    reason when it cannot be made (a parent that is a file, a folder that refuses it)."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--log-dir {path}: cannot make the folder ({e.strerror or type(e).__name__})") from None
+
+
 def read_yaml(path: str) -> dict:
     """The sections of a ``--config`` file (ValueError naming the file for a missing or bad one)."""
     import yaml
@@ -139,6 +148,9 @@ def read_yaml(path: str) -> dict:
     try:
         with open(path) as f:
             data = yaml.safe_load(f) or {}
+    except UnicodeDecodeError as e:  # a ValueError that cannot be rebuilt from its message: say it here
+        raise ValueError(f"--config {path} is not a text YAML file (byte {e.object[e.start]:#04x} at offset {e.start} "
+                         f"is not UTF-8)") from None
     except (OSError, yaml.YAMLError) as e:
         raise ValueError(f"--config {path} is not readable YAML: {e}") from None
     if not isinstance(data, dict):
@@ -265,8 +277,9 @@ def main(argv=None):
             if saved:
                 check_resumable(start, saved, configs)  # before the env is built
             check_one_process(configs["sac"], torchrun_world_size() > 1)  # before the process group too
+            make_log_dir(configs["train"].log_dir)  # last: any other bad input writes nothing
         except (ValueError, TypeError) as e:
-            raise type(e)(with_flag(str(e), args)) from None
+            raise (TypeError if isinstance(e, TypeError) else ValueError)(with_flag(str(e), args)) from None
     distributed, device = init_distributed(configs["train"].device)
     if device is not None:
         configs["train"] = dataclasses.replace(configs["train"], device=device)
