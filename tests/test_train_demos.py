@@ -207,3 +207,22 @@ def test_demo_rows_have_their_own_relabel_fraction():
         assert abs(float(relabelled[:1000].float().mean()) - 0.8) < 0.07
     with pytest.raises(ValueError, match="demo_relabel_fraction must be in"):
         SACConfig(demo_relabel_fraction=1.5)
+
+
+def test_the_learners_slots_cover_demo_rows_with_more_blocks_than_any_online_row(tmp_path):
+    """Online rows of 1 block, demo rows of 2 (of 2 slots): the learner runs 2 slots, and an update
+    on that batch runs (on the CPU a row with an active slot past ``slots`` is refused)."""
+    runner = tiny_toy_runner(tmp_path / "run", 1)
+    online, demos = replay_at(0.3, worlds=8, objects=2), replay_at(-0.3, worlds=8, objects=2)
+    online.mask[..., 1] = 0.0  # 1 block online
+    online.slot_extent.fill_(1)
+    runner.replay, runner.demos = online, demos
+    obs_mask = torch.zeros(8, 2)
+    obs_mask[:, 0] = 1.0
+    runner.update_slots(obs_mask)
+    assert runner.slots == 2
+    losses = runner.update()
+    assert all(torch.isfinite(v).all() for v in losses.values())
+    runner.demos = None
+    runner.update_slots(obs_mask)
+    assert runner.slots == 1

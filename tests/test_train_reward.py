@@ -100,3 +100,29 @@ def test_sampled_goals_lie_in_goal_region():
     assert ((goals[..., 2][air] >= rest) & (goals[..., 2][air] <= rest + rz + 1e-6)).all()
     # Spread over the whole region, not a point.
     assert (goals[..., 0] - centre).std() > rx / 5
+
+
+def test_a_block_exactly_at_the_success_distance_is_at_its_goal():
+    """Kernel and torch twin agree at the boundary: a block exactly ``success_distance`` (1/16 m: every
+    coordinate below is a float32-exact multiple of 1/1024) from its goal is at the goal (reward 0,
+    success), 1 mm farther it is not. The env's task kernel runs on positions written by hand."""
+    from bimanual_newton import TaskConfig
+
+    d = 0.0625
+    env = make_env(2, "cpu", EnvConfig(seed=4, task=TaskConfig(success_distance=d),
+                                       curriculum=CurriculumConfig(mode="fixed", objects_initial=1.0)))
+    env.reset()
+    goals = wp.to_torch(env.episode.goals)
+    joint_q = wp.to_torch(env.sim.state_0.joint_q)
+    q0 = env.sim.scene.indices.object_q_start.numpy()[:, 0]
+    goal = torch.tensor([0.25, 0.0, 0.4375])
+    for w, offset in ((0, d), (1, d + 1.0 / 1024)):
+        goals[w, 0] = goal
+        joint_q[q0[w]:q0[w] + 3] = goal + torch.tensor([offset, 0.0, 0.0])
+    env.ik.forward()
+    env._evaluate_task()
+    reward, success = wp.to_torch(env.outputs.reward), wp.to_torch(env.outputs.success)
+    assert success.tolist() == [True, False] and reward.tolist() == [0.0, -1.0]
+    position = torch.stack([joint_q[q0[w]:q0[w] + 3] for w in range(2)]).unsqueeze(1)
+    twin, twin_success = compute_reward(position, goals[:, :1].clone(), torch.ones(2, 1), env.config.task)
+    assert twin_success.tolist() == [True, False] and twin.tolist() == [0.0, -1.0]
