@@ -212,6 +212,21 @@ def test_tcp_targets_under_the_ramp_drive_by_hand(files):
                                [[-0.30, 0.0, 0.04], [0.40, 0.0, 0.30]], atol=1e-12)
 
 
+def test_the_target_filter_keeps_the_clipped_target_at_a_bound(files):
+    """``target_filter`` 0.5: a target pushed past arm 0's upper x bound (-0.02) is kept as clipped, so a
+    push back moves it inside at once, as the env's filter does (it filters the clipped target). By hand,
+    TCP at x -0.10: +1 -> 0.5 x 0.10 + 0.5 x -0.10 = 0.0 -> -0.02; +1 -> 0.5 x 0.10 + 0.5 x -0.02 = 0.04
+    -> -0.02; -1 -> 0.5 x -0.30 + 0.5 x -0.02 = -0.16 (with the unclipped 0.04 kept: -0.13)."""
+    runner = PolicyRunner(files.torchscript)
+    runner.spec = {**runner.spec, "target_filter": 0.5}
+    runner._previous_target = None
+    tcp, still = np.array([[-0.10, 0.0, 0.10], [0.40, 0.0, 0.10]]), np.zeros((2, 3))
+    push = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert runner.tcp_targets(tcp, still, push)[0, 0] == pytest.approx(-0.02, abs=1e-12)
+    assert runner.tcp_targets(tcp, still, push)[0, 0] == pytest.approx(-0.02, abs=1e-12)
+    assert runner.tcp_targets(tcp, still, -push)[0, 0] == pytest.approx(-0.16, abs=1e-12)
+
+
 @pytest.mark.parametrize("yaml, symmetry", [("toy: {task: {hide_partner_arm: true}}\n", "none"),
                                             ("network: {hide_partner: true}\n", "both")])
 def test_a_human_robot_export_ignores_the_partner_arm(tmp_path, files, states, yaml, symmetry):
