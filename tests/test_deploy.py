@@ -219,7 +219,7 @@ def test_the_target_filter_keeps_the_clipped_target_at_a_bound(files):
     -> -0.02; -1 -> 0.5 x -0.30 + 0.5 x -0.02 = -0.16 (with the unclipped 0.04 kept: -0.13)."""
     runner = PolicyRunner(files.torchscript)
     runner.spec = {**runner.spec, "target_filter": 0.5}
-    runner._previous_target = None
+    runner.reset()
     tcp, still = np.array([[-0.10, 0.0, 0.10], [0.40, 0.0, 0.10]]), np.zeros((2, 3))
     push = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert runner.tcp_targets(tcp, still, push)[0, 0] == pytest.approx(-0.02, abs=1e-12)
