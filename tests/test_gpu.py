@@ -1,0 +1,96 @@
+"""Tests only a CUDA device can run (marker ``gpu``; skipped without CUDA): the learner's CUDA
+options, the CUDA-graph warm-up, and checkpoints written on CUDA read on the CPU.
+
+On the GPU machine, after ``source .device/setup.sh``: ``python -m pytest -q -m gpu tests/test_gpu.py``
+(the learner's tests need torch alone)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from train.networks import NetworkConfig
+from train.relabel import RelabelConfig
+from train.sac import SAC, SACConfig
+
+pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
+
+SMALL = NetworkConfig(width=32, heads=2, layers=1, feedforward=64, head_hidden=32)
+
+
+def toy_replay(device):
+    from tests.test_train_demos import replay_at
+
+    replay = replay_at(0.3, rows=8, worlds=16, objects=2)
+    for name, value in vars(replay).items():
+        if torch.is_tensor(value):
+            setattr(replay, name, value.to(device))
+    replay.device = torch.device(device)
+    return replay
+
+
+@pytest.mark.parametrize("fields", [{"tf32": True}, {"bf16": True}, {"fused_adam": True},
+                                    {"bf16": True, "fused_adam": True}])
+def test_the_learners_cuda_options_update(fields):
+    """TF32, bf16 and fused Adam on CUDA: updates run, losses finite, the networks move, TF32's switch set."""
+    agent = SAC(SACConfig(batch_size=64, update_mode="eager", **fields), SMALL, "cuda",
+                relabel=RelabelConfig(mode="none"))
+    replay = toy_replay("cuda")
+    before = [p.detach().clone() for p in agent.critic.parameters()]
+    generator = torch.Generator(device="cuda").manual_seed(0)
+    for _ in range(3):
+        losses = agent.update(replay, generator)
+    assert all(bool(torch.isfinite(v).all()) for v in losses.values())
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.critic.parameters()))
+    if fields.get("tf32"):
+        assert torch.backends.cuda.matmul.allow_tf32
+
+
+def test_the_cuda_graph_warm_up_leaves_the_learner_as_one_eager_update_would():
+    """The same start and batch: one graphed update (after its warm-up and capture) and one eager
+    update leave the same networks and Adam moments (TF32 off: fp32 both)."""
+    agents = []
+    for mode in ("eager", "cuda_graph"):
+        torch.manual_seed(0)
+        agents.append(SAC(SACConfig(batch_size=64, update_mode=mode, tf32=False), SMALL, "cuda",
+                          relabel=RelabelConfig(mode="none")))
+    eager, graphed = agents
+    graphed.load_state_dict(eager.state_dict())
+    replay = toy_replay("cuda")
+    batch = eager.make_batch(replay, torch.Generator(device="cuda").manual_seed(1))
+    eager.update_batch(batch)
+    graphed.update_batch(dataclasses.replace(batch))
+    assert graphed.update_mode == "cuda_graph"
+    for a, b in zip(eager.critic.parameters(), graphed.critic.parameters()):
+        torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-5)
+    sa, sb = eager.critic_optimizer.state_dict()["state"], graphed.critic_optimizer.state_dict()["state"]
+    for i in sa:
+        torch.testing.assert_close(sb[i]["exp_avg"], sa[i]["exp_avg"], atol=1e-6, rtol=1e-5)
+        assert float(sb[i]["step"]) == float(sa[i]["step"]) == 1.0
+
+
+def test_a_checkpoint_written_on_cuda_loads_on_the_cpu(tmp_path):
+    """A toy run on CUDA: its checkpoint resumes on the CPU (sampling generator of another kind,
+    capturable Adam) and exports with tools.export_policy."""
+    from tests.toy_runs import TINY_TOY_YAML
+    from tools.export_policy import main as export_main
+    from train import cli
+
+    yaml = tmp_path / "tiny.yaml"
+    yaml.write_text(TINY_TOY_YAML)
+    common = ["--env", "toy", "--num-envs", "8", "--config", str(yaml)]
+    runner = cli.build_runner(cli.build_configs(cli.parse_args(
+        [*common, "--device", "cuda", "--max-iterations", "3", "--log-dir", str(tmp_path / "cuda_run")])))
+    assert runner.device.type == "cuda"
+    runner.run()
+    path = tmp_path / "cuda_run" / "checkpoint.pt"
+    args = cli.parse_args([*common, "--device", "cpu", "--resume", str(path), "--max-iterations", "4",
+                           "--log-dir", str(tmp_path / "cpu_run")])
+    resumed = cli.build_runner(cli.build_configs(args))
+    resumed.load(str(path))
+    resumed.run()
+    assert resumed.iteration == 4
+    assert export_main([str(path), "--format", "torchscript", "--out", str(tmp_path / "policy.pt")]) in (0, None)
+    assert (tmp_path / "policy.pt").exists()
