@@ -148,7 +148,8 @@ def test_help_is_grouped_by_section_with_docstrings_and_the_dataclass_defaults(c
 
 
 OPTIONAL = {"device": ("cuda", ["cuda"]), "log_alpha_clamp": ((-1.0, 1.0), ["-1", "1"]),
-            "joint_speed_fraction": (0.5, ["0.5"]), "objects_max_handovers": (2, ["2"])}
+            "joint_speed_fraction": (0.5, ["0.5"]), "objects_max_handovers": (2, ["2"]),
+            "demo_relabel_fraction": (0.25, ["0.25"])}
 """Fields whose default is None: a value and how it is typed."""
 
 

@@ -155,7 +155,7 @@ def test_after_a_count_change_the_next_demo_batch_holds_rows_of_the_new_count(tm
     collection runs one time limit: 3 steps); after its first iteration the count becomes 2 as a
     decision of the rule writes it. With ``demo_follow`` the demo replay is topped up at 2 blocks
     (6 steps: the 2-block time limit) and the next demo batch holds 2-block rows; without, none."""
-    from bimanual_newton.config import SceneConfig
+    from scenes.config import SceneConfig
     from scenes.layout import PACING
     from train.replay import ReplayConfig
     from train.runner import Runner, TrainConfig
