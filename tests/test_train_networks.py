@@ -166,16 +166,18 @@ def test_policy_sampling_traces_under_torch_compile():
 
 
 @pytest.mark.parametrize("symmetry", ["none", "both"])
-def test_attention_by_hand_equals_the_fused_kernel(symmetry):
-    """NetworkConfig.attention is a speed choice: sdpa and matmul give the same outputs (float
-    reassociation: 1e-6) on the same weights, masks with inactive slots included."""
+@pytest.mark.parametrize("other", ["sdpa", "blocked"])
+def test_every_attention_mode_gives_the_same_networks(symmetry, other):
+    """NetworkConfig.attention is a speed choice: sdpa (fused) and blocked (block-diagonal groups)
+    give the outputs of the softmax by hand (float reassociation: 1e-5) on the same weights, masks
+    with inactive slots included."""
     outputs = {}
-    for mode in ("sdpa", "matmul"):
+    for mode in ("matmul", other):
         torch.manual_seed(0)
         policy, critic = build_networks(replace(SMALL, symmetry=symmetry, attention=mode))
         tokens, mask, action = random_batch(3)
         outputs[mode] = (policy(tokens, mask, deterministic=True)[0], *critic(tokens, mask, action))
-    for a, b in zip(outputs["sdpa"], outputs["matmul"]):
+    for a, b in zip(outputs["matmul"], outputs[other]):
         assert (a - b).abs().max() <= 1e-5
     with pytest.raises(ValueError, match="NetworkConfig.attention must be one of"):
         NetworkConfig(attention="flash")
@@ -249,17 +251,3 @@ def test_blocked_attention_keeps_rows_apart():
     x2[1] += 5.0
     y2 = layer(x2, attend)
     assert torch.equal(y[0], y2[0]) and not torch.allclose(y[1], y2[1])
-
-
-@pytest.mark.parametrize("symmetry", ["none", "both"])
-def test_blocked_networks_equal_the_default_ones(symmetry):
-    """Whole actor and critic with ``attention="blocked"``: the same outputs as by hand (1e-5), masks
-    with inactive slots included."""
-    outputs = {}
-    for mode in ("matmul", "blocked"):
-        torch.manual_seed(0)
-        policy, critic = build_networks(replace(SMALL, symmetry=symmetry, attention=mode))
-        tokens, mask, action = random_batch(3)
-        outputs[mode] = (policy(tokens, mask, deterministic=True)[0], *critic(tokens, mask, action))
-    for a, b in zip(outputs["matmul"], outputs["blocked"]):
-        assert (a - b).abs().max() <= 1e-5
