@@ -298,8 +298,9 @@ class TaskConfig:
 
 
 OBJECTS_RULES = ("capped", "reference")
-GAP_RULES = ("nho", "2ho")
 """``CurriculumConfig.objects_rule`` names, in the order of ``kernels.curriculum`` OBJECTS_* codes."""
+GAP_RULES = ("nho", "2ho")
+"""``CurriculumConfig.gap_rule`` names, in the order of ``kernels.curriculum`` GAP_* codes."""
 
 
 @dataclass(frozen=True)

@@ -159,11 +159,11 @@ def test_evaluation_in_a_side_env_leaves_the_training_worlds_running(tmp_path, s
         assert env.steps_taken == 0, "the training env was stepped"
         assert torch.equal(env.episode_step, steps) and torch.equal(env._obs.tokens, tokens)
         assert torch.equal(runner.replay._t, open_rows), "the replay's open episodes were cut"
-        assert runner.outside.restart_if_stepped(obs) is obs
+        assert runner.restart_if_stepped(obs) is obs
     else:
         assert env.steps_taken > 0 and not torch.equal(env.episode_step, steps)
         env.episode_step.fill_(5)
-        runner.outside.restart_if_stepped(obs)
+        runner.restart_if_stepped(obs)
         assert not env.episode_step.any(), "after an evaluation in the training env its worlds restart"
     # The same episodes in the training env itself: the same table.
     (tmp_path / "reference").mkdir()
@@ -304,5 +304,5 @@ def test_a_side_env_that_cannot_be_built_falls_back_to_the_training_env(tmp_path
     assert "warning: no side env for evaluation and demos (CUDA out of memory. Tried to allocate 2.00 GiB)" in capsys.readouterr().out
     assert table[..., 1].sum() == 16 and env.steps_taken > 0
     env.episode_step.fill_(5)
-    runner.outside.restart_if_stepped(obs)
+    runner.restart_if_stepped(obs)
     assert not env.episode_step.any()

@@ -70,7 +70,3 @@ class OutsideEnv:
         """Whether evaluation and demos step the training env (whose worlds must then restart)."""
         return not self.side_env
 
-    def restart_if_stepped(self, obs):
-        """After evaluation or demo collection: a fresh start of every training world when they ran
-        in the training env (its worlds were reset), else the training observation as it was."""
-        return self.training_env.reset() if self.stepped_training_env else obs

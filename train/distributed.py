@@ -100,6 +100,7 @@ class CurriculumSync:
         self.pacing = env.curriculum_pacing.clone()
         """The cohort window on those sums: counts summed over the ranks, the rule's state shared."""
         self._counts = [PACING[name] for name in PACING_COUNTED]
+        self._state = [slot for slot in PACING.values() if slot not in self._counts]  # the rule's own slots
         self.restart()
 
     def restart(self):
@@ -117,8 +118,7 @@ class CurriculumSync:
         self.pacing[self._counts] += new[local.numel():]
         self._counted.copy_(local)
         self.env.advance_curriculum(self.stats, self.pacing)
-        state = [i for i in range(pacing.numel()) if i not in self._counts]
-        pacing[state] = self.pacing[state]
+        pacing[self._state] = self.pacing[self._state]
         self._counted_pacing.copy_(pacing)
 
 

@@ -55,8 +55,8 @@ class NetworkConfig:
     """How attention is computed: auto (the softmax by hand at up to ``BY_HAND_SLOTS`` token slots, where
     it is the faster one on the CPU and on CUDA, fused ``scaled_dot_product_attention`` above), sdpa or
     matmul (either one at every size), or blocked (:func:`blocked_attention`: groups of rows as one
-    ~128-token product per head, on the tensor cores, no copies of q, k, v; its GPU speed is owed). The
-    same function: a speed choice."""
+    ~128-token product per head, on the tensor cores, no copies of q, k, v; on an H200 faster at 2 slots,
+    slower at 8: benchmarks/RESULTS.md). The same function: a speed choice."""
     hide_partner: bool = False
     """Human-robot mode (paper Sec. IV-D): the actor sees its partner arm's state as zeros. Applied
     to each of the actor's passes after the mirror map, so in the shared actor's mirrored pass too

@@ -22,18 +22,18 @@ import sys
 import torch
 
 from .checkpoint import CheckpointError, read_checkpoint
+from .sac import OPTIMIZER_NAMES
 
 MANIFEST = "portable.json"
 PART_BYTES = 15 * 2**20
 """Bytes per part at most (under the 16 MiB a machine returns per file)."""
-OPTIMISERS = ("actor_optimizer", "critic_optimizer", "alpha_optimizer")
 
 
 def without_moments(agent_state: dict) -> dict:
     """The agent's state with every optimiser's per-parameter state (Adam's moments and step) left
     out; its hyperparameters stay, so loading it gives fresh optimisers at the saved settings."""
     out = dict(agent_state)
-    for name in OPTIMISERS:
+    for name in OPTIMIZER_NAMES:
         out[name] = {"state": {}, "param_groups": agent_state[name]["param_groups"]}
     return out
 

@@ -262,7 +262,7 @@ class Runner:
                     table = self.evaluation.evaluate()
                     if self.evaluation.keep_best(table, self.iteration):
                         self.save(os.path.join(cfg.log_dir, BEST_NAME))
-                    obs = self._restart_if_stepped(obs)
+                    obs = self.restart_if_stepped(obs)
                     start += time.perf_counter() - eval_start  # evaluation is not training time
                     last_log += time.perf_counter() - eval_start
                 now = time.perf_counter()
@@ -349,14 +349,14 @@ class Runner:
     def collect_demos(self, obs):
         """Top the demo replay up with the expert (:func:`train.demos.collect_demos`) in the outside
         env at the current curricula, for ``TrainConfig.demos`` transitions or one time limit at the
-        current count, whichever is longer; the next observation (:meth:`OutsideEnv.restart_if_stepped`)."""
+        current count, whichever is longer; the next observation (:meth:`restart_if_stepped`)."""
         env = self.outside.get()
         if self._expert is None:
             self._expert = expert_for(env)
         collect_demos(env, self.demos, self._expert, demo_collection_steps(self.train.demos, env),
                       cut=self.replay if env is self.env else None)
         self._changes_seen = float(self.curriculum_pacing[PACING["changes"]])
-        return self._restart_if_stepped(obs)
+        return self.restart_if_stepped(obs)
 
     def _curricula_changed(self) -> bool:
         """Whether a curriculum value changed since the demo replay last followed (one host read)."""
@@ -369,8 +369,10 @@ class Runner:
             self.curriculum_sync.restart()
         return obs
 
-    def _restart_if_stepped(self, obs):
-        """After evaluation or demo collection: :meth:`OutsideEnv.restart_if_stepped`, the cohort with it."""
+    def restart_if_stepped(self, obs):
+        """After evaluation or demo collection: a fresh start of every training world (the cohort with
+        them) when they ran in the training env (:attr:`OutsideEnv.stepped_training_env`: its worlds were
+        reset), else the training observation as it was."""
         return self._reset_env() if self.outside.stepped_training_env else obs
 
     def updates_due(self) -> int:

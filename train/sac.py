@@ -273,6 +273,10 @@ class NonFiniteGuard:
         return ok
 
 
+OPTIMIZER_NAMES = ("actor_optimizer", "critic_optimizer", "alpha_optimizer")
+"""The learner's optimisers, as attributes of :class:`SAC` and keys of its state dict."""
+
+
 def concat_batches(first: Batch, second: Batch) -> Batch:
     """The rows of ``first`` then ``second`` as one batch (a field None in both stays None; a part
     whose ``relabelled`` is None had none relabelled)."""
@@ -306,6 +310,9 @@ class SAC:
                  distributed: Distributed | None = None):
         self.config, self.network_config = config, network
         self.relabel_config, self.task, self.scene = relabel or RelabelConfig(), task or TaskConfig(), scene or SceneConfig()
+        self.demo_relabel_config = (self.relabel_config if config.demo_relabel_fraction is None else
+                                    dataclasses.replace(self.relabel_config, fraction=config.demo_relabel_fraction))
+        """How the demo rows are relabelled (``SACConfig.demo_relabel_fraction``)."""
         self.device = torch.device(device)
         success_distance = self.task.success_distance if network.phasic else None
         self.policy, self.critic = (m.to(self.device) for m in build_networks(network, success_distance))
@@ -381,10 +388,7 @@ class SAC:
         batch = self._part(replay, self.config.batch_size - n_demo, generator)
         if n_demo == 0:
             return batch
-        demo_relabel = self.relabel_config
-        if self.config.demo_relabel_fraction is not None:
-            demo_relabel = dataclasses.replace(demo_relabel, fraction=self.config.demo_relabel_fraction)
-        return concat_batches(batch, self._part(demos, n_demo, generator, demo_relabel))
+        return concat_batches(batch, self._part(demos, n_demo, generator, self.demo_relabel_config))
 
     def demo_rows(self) -> int:
         """Rows of each batch drawn from the demo replay (when there is one)."""
@@ -471,7 +475,7 @@ class SAC:
         self.target_critic.load_state_dict(state["target_critic"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        for name in ("actor_optimizer", "critic_optimizer", "alpha_optimizer"):
+        for name in OPTIMIZER_NAMES:
             optimizer = getattr(self, name)
             capturable = [group.get("capturable", False) for group in optimizer.param_groups]
             optimizer.load_state_dict(state[name])

@@ -55,7 +55,7 @@ class PeriodicEvaluation:
 
         Restarts every world of that env (``env.reset()``); when it is the training env the replay
         ends its running episodes there, so no "future" step crosses the cut (the caller restarts the
-        training worlds, :meth:`OutsideEnv.restart_if_stepped`). Nothing of the evaluation is stored.
+        training worlds, :meth:`train.runner.Runner.restart_if_stepped`). Nothing of the evaluation is stored.
         Stops once every world has finished its first episode, read every ``check_every`` steps (one
         host sync each; 0: always ``max_episode_length`` steps): later steps would count nothing. The
         env's ``curriculum``, ``episode_stats`` and ``curriculum_stats`` are restored afterwards (the
