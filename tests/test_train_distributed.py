@@ -101,3 +101,24 @@ def test_the_sim_env_advances_its_curricula_on_given_statistics_only_when_told()
     assert env.curriculum_values["opposite_goal_prob"] == pytest.approx(opposite + step)
     assert pacing[PACING["changes"]] == 1.0
     assert summed.sum() == 0.0  # a new window starts on the statistics that fired
+
+
+def test_curriculum_sync_hands_the_window_back_to_the_env():
+    """Under ranks the env only counts; :class:`CurriculumSync` decides on the sums and hands the
+    window's state (open, steps, decisions) back to the env, whose resets admit by it. One process
+    (the sums are its own counts), 2 CPU worlds, 3-step episodes, cohorts of 2 episodes."""
+    from bimanual_newton import CurriculumConfig, EnvConfig, TaskConfig, make_env
+    from train.distributed import CurriculumSync, Distributed
+
+    config = EnvConfig(seed=2, task=TaskConfig(steps_per_object=3),
+                       curriculum=CurriculumConfig(cohort_episodes=2, cohort_steps=1, min_episodes=1))
+    env = make_env(2, device="cpu", config=config)
+    sync = CurriculumSync(env, Distributed())
+    env.reset()
+    sync.restart()
+    for _ in range(12):
+        env.step(torch.zeros(2, 8))
+        sync.sync()
+        for name in ("open", "steps", "decisions", "changes"):
+            assert env.curriculum_pacing[PACING[name]] == sync.pacing[PACING[name]], name
+    assert sync.pacing[PACING["decisions"]] >= 2  # cohorts completed and were judged on the sums
