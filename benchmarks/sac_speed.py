@@ -11,6 +11,7 @@ host sync in either shows up as ``host_syncs``. One JSON line per variant.
 
     python -m benchmarks.sac_speed --device cuda --active 1 2 8 --variants fp32-all eager cuda_graph cuda_graph+bf16+fused
     python -m benchmarks.sac_speed --device cpu --num-envs 64 --batch-size 256 --updates 5 --warmup 2 --variants eager cuda_graph
+    python -m benchmarks.sac_speed --device cuda --active 1 --mix 0.1 --variants cuda_graph cuda_graph+no_groups
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import time
 
 import torch
 
+from bimanual_newton.toy import make_toy_env
 from train.cli import build_configs, build_runner, parse_args
 from train.replay import trim_slots
 
@@ -42,6 +44,10 @@ VARIANTS = {
     "cuda_graph+bf16+fused+matmul": GRAPH + ["--bf16", "--fused-adam", "--attention", "matmul"],
     "cuda_graph+blocked": GRAPH + ["--attention", "blocked"],
     "cuda_graph+bf16+fused+blocked": GRAPH + ["--bf16", "--fused-adam", "--attention", "blocked"],
+    "cuda_graph+broadcast": GRAPH + ["--attention", "broadcast"],
+    "cuda_graph+compile+broadcast": GRAPH + ["--compile", "--attention", "broadcast"],
+    "cuda_graph+bf16+fused+broadcast": GRAPH + ["--bf16", "--fused-adam", "--attention", "broadcast"],
+    "cuda_graph+no_groups": GRAPH + ["--sac.slot-groups", "off"],
     "cuda_graph+bf16": GRAPH + ["--bf16"],
     "cuda_graph+fused": GRAPH + ["--fused-adam"],
     "cuda_graph+bf16+fused": GRAPH + ["--bf16", "--fused-adam"],
@@ -63,28 +69,47 @@ def host_syncs(fn) -> str:
         torch.cuda.set_sync_debug_mode("default")
 
 
+def runner_batch(runner):
+    """The batch the runner's next update draws (row groups included when ``slot_groups`` is on)."""
+    plans = runner.slot_plans(None) if runner.agent.config.slot_groups else None
+    return runner.agent.make_batch(runner.replay, runner.generator, plans=plans)
+
+
 def update_flops(runner) -> int:
     """FLOPs of one eager update (forward and backward) at the runner's batch and slot count."""
     from torch.utils.flop_counter import FlopCounterMode
 
     agent = runner.agent
-    batch = agent.make_batch(runner.replay, runner.generator)
-    if runner.slots < batch.mask.shape[-1]:
+    batch = runner_batch(runner)
+    if batch.groups is None and runner.slots < batch.mask.shape[-1]:
         batch = trim_slots(batch, runner.slots)
     with FlopCounterMode(display=False) as counter:
         agent._update(batch, True)
     return counter.get_total_flops()
 
 
-def time_variant(name: str, active: int, args) -> dict:
+def filled_runner(flags: list[str], active: int, args):
+    """A toy-env runner with ``flags``, its replay filled (``args.mix`` of the steps at one block more)."""
     argv = ["--env", "toy", "--num-envs", str(args.num_envs), "--device", args.device, "--batch-size",
             str(args.batch_size), "--symmetry", args.symmetry, "--relabel", args.relabel, "--log-dir", "/tmp/sac_speed"]
-    configs = build_configs(parse_args(argv + VARIANTS[name]))
+    configs = build_configs(parse_args(argv + flags))
     configs["env"] = type(configs["env"])(**{**configs["env"].__dict__, "num_objects": active})
     runner = build_runner(configs)
     obs = runner.env.reset()
-    for _ in range(args.fill_steps):
+    mixed = int(round(args.mix * args.fill_steps))  # the last steps at one block more (a curriculum at active + mix)
+    for _ in range(args.fill_steps - mixed):
         obs = runner.collect(obs)
+    if mixed:
+        runner.env = make_toy_env(args.num_envs, args.device,
+                                  type(configs["env"])(**{**configs["env"].__dict__, "num_objects": active + 1}))
+        obs = runner.env.reset()
+        for _ in range(mixed):
+            obs = runner.collect(obs)
+    return runner
+
+
+def time_variant(name: str, active: int, args) -> dict:
+    runner = filled_runner(VARIANTS[name], active, args)
     if args.all_slots or name.endswith("-all"):
         runner.slots = runner.env.max_objects
     cuda = runner.device.type == "cuda"
@@ -100,10 +125,11 @@ def time_variant(name: str, active: int, args) -> dict:
 
     warm_s = timed(runner.update, args.warmup)
     dt = timed(runner.update, args.updates)
-    make_batch = lambda: runner.agent.make_batch(runner.replay, runner.generator)  # noqa: E731
+    make_batch = lambda: runner_batch(runner)  # noqa: E731
     batch_s = timed(make_batch, args.updates)
     flops = update_flops(runner)
     row = {"bench": "sac_speed", "variant": name, "flags": " ".join(VARIANTS[name]), "active": active,
+           "mix": args.mix, "stored_extents": runner.replay.extent_counts().tolist(),
            "slots_run": runner.slots, "tflop_per_update": round(flops / 1e12, 3),
            "tflop_per_s": round(flops * args.updates / dt / 1e12, 1),
            "device": torch.cuda.get_device_name() if cuda else "cpu", "batch": args.batch_size,
@@ -128,6 +154,8 @@ def main(argv=None):
     p.add_argument("--active", type=int, nargs="+", default=[8], help="active blocks of the 8 slots, one run each")
     p.add_argument("--all-slots", action="store_true", help="run all 8 slots (no trimming to the active ones)")
     p.add_argument("--fill-steps", type=int, default=50)
+    p.add_argument("--mix", type=float, default=0.0,
+                   help="share of the fill steps stepped with one block more (0.1: a 90 %% / 10 %% replay)")
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--updates", type=int, default=200)
     p.add_argument("--variants", nargs="+", default=["eager", "bf16", "fused", "compile", "cuda_graph",

@@ -166,10 +166,10 @@ def test_policy_sampling_traces_under_torch_compile():
 
 
 @pytest.mark.parametrize("symmetry", ["none", "both"])
-@pytest.mark.parametrize("other", ["sdpa", "blocked"])
+@pytest.mark.parametrize("other", ["sdpa", "blocked", "broadcast"])
 def test_every_attention_mode_gives_the_same_networks(symmetry, other):
-    """NetworkConfig.attention is a speed choice: sdpa (fused) and blocked (block-diagonal groups)
-    give the outputs of the softmax by hand (float reassociation: 1e-5) on the same weights, masks
+    """NetworkConfig.attention is a speed choice: sdpa (fused), blocked (block-diagonal groups) and
+    broadcast (elementwise products and sums) give the outputs of the softmax by hand (float reassociation: 1e-5) on the same weights, masks
     with inactive slots included."""
     outputs = {}
     for mode in ("matmul", other):
@@ -207,9 +207,11 @@ def test_a_resume_may_change_how_attention_is_computed_only():
     assert refused == ["network.width 256 -> 128"]
 
 
+@pytest.mark.parametrize("mode", ["blocked", "broadcast"])
 @pytest.mark.parametrize("slots", range(1, 9))
-def test_blocked_attention_equals_the_per_row_attention(slots):
-    """``attention="blocked"`` (groups of rows as one block-diagonal product per head) against today's
+def test_fast_attention_equals_the_per_row_attention(slots, mode):
+    """``attention="blocked"`` (groups of rows as one block-diagonal product per head) and
+    ``"broadcast"`` (the products as broadcast multiplies and sums) against today's
     softmax by hand, on random masks with at least one active slot per row (some rows a single one)
     and a batch of 48 rows: in fp32 the outputs (unit scale) and the input's gradients within 1e-5;
     in fp64 every weight's gradient (a sum over 384 tokens, entries up to ~50) within 1e-9."""
@@ -221,9 +223,9 @@ def test_blocked_attention_equals_the_per_row_attention(slots):
     x = torch.randn(48, slots, 64)
     for dtype, tolerance in ((torch.float32, 1e-5), (torch.float64, 1e-9)):
         results = []
-        for mode in ("matmul", "blocked"):
+        for m in ("matmul", mode):
             torch.manual_seed(100)
-            layer = MaskedSelfAttention(64, 4, mode).to(dtype)
+            layer = MaskedSelfAttention(64, 4, m).to(dtype)
             xi = x.to(dtype).clone().requires_grad_(True)
             y = layer(xi, attend)
             (y * torch.linspace(-1, 1, y.numel(), dtype=dtype).view_as(y)).sum().backward()

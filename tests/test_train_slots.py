@@ -109,7 +109,7 @@ def test_a_slot_count_below_an_active_slot_is_refused():
     class OneBatch:  # SAC.update draws from a replay; this one always gives ``b``
         pass
 
-    sac.make_batch = lambda replay, generator=None, demos=None: b
+    sac.make_batch = lambda replay, generator=None, demos=None, plans=None: b
     with pytest.raises(ValueError, match="active slot past the first 2 slots"):
         sac.update(OneBatch(), slots=2)
     assert sac.updates == 0
@@ -135,7 +135,8 @@ def test_the_runner_runs_the_slots_of_its_replay_and_observation(tmp_path):
     obs = runner.env.reset()
     seen = []
     update = runner.agent.update
-    runner.agent.update = lambda replay, generator=None, slots=None, demos=None: seen.append(slots) or update(replay, generator, slots, demos)
+    runner.agent.update = lambda replay, generator=None, slots=None, demos=None, plans=None: \
+        seen.append(slots) or update(replay, generator, slots, demos, plans)
     for _ in range(4):
         obs = runner.collect(obs)
         runner.learn()

@@ -12,9 +12,10 @@ Capture follows torch's recipe: a few warm-up updates on a side stream (cuBLAS h
 state), then the capture. The warm-up must not train, so every learner tensor it changed is put
 back in place afterwards (a fresh Adam state back to zero), and so is the CUDA RNG.
 
-The learner runs only the token slots in use (``SAC.update``'s ``slots``), so the batch's slot
-count changes as the object curriculum climbs: one set of static tensors and graphs per slot
-count, captured the first time it comes, all in one memory pool (they never run at once).
+The learner runs only the token slots in use (``SAC.update``'s ``slots``, or each row group at its
+own: ``SACConfig.slot_groups``), so the batch's layout changes as the object curriculum climbs: one
+set of static tensors and graphs per layout (slot count, or row groups), captured the first time it
+comes, all in one memory pool (they never run at once).
 
 On the CPU the same static-buffer path runs uncaptured, so a CPU test checks it against eager.
 """
@@ -32,22 +33,27 @@ STATIC_FIELDS = ("tokens", "next_tokens", "mask", "action", "reward", "terminate
 WARMUP_UPDATES = 3
 
 
+def layout(batch: Batch) -> int | tuple:
+    """What a graph is captured for: the batch's row groups, or its slot count when it has none."""
+    return batch.groups if batch.groups is not None else batch.mask.shape[-1]
+
+
 class GraphedUpdate:
     """``agent``'s update on static batch tensors, replayed from one CUDA graph per (slot count,
     actor/no-actor step)."""
 
     def __init__(self, agent):
         self.agent = agent
-        self.static: dict[int, Batch] = {}
-        """Slot count -> the static batch its graphs read."""
-        self.graphs: dict[tuple[int, bool], tuple[torch.cuda.CUDAGraph, dict]] = {}
+        self.static: dict[int | tuple, Batch] = {}
+        """Batch layout (slot count, or the row groups of a slot plan) -> the static batch its graphs read."""
+        self.graphs: dict[tuple[int | tuple, bool], tuple[torch.cuda.CUDAGraph, dict]] = {}
         self.pool = None
 
     def __call__(self, batch: Batch, with_actor: bool) -> dict[str, torch.Tensor]:
         static = self.copy_in(batch)
         if self.agent.device.type != "cuda":
             return self.agent._update(static, with_actor)
-        key = (static.mask.shape[-1], with_actor)
+        key = (layout(static), with_actor)
         if key not in self.graphs:
             self.graphs[key] = self.capture(static, with_actor)
         graph, out = self.graphs[key]
@@ -55,16 +61,16 @@ class GraphedUpdate:
         return out
 
     def copy_in(self, batch: Batch) -> Batch:
-        """Copy ``batch`` into the static tensors of its slot count (made on its first call); discount None is γ."""
+        """Copy ``batch`` into the static tensors of its layout (made on its first call); discount None is γ."""
         discount = batch.discount if batch.discount is not None else torch.full_like(batch.reward, self.agent.config.gamma)
         values = {name: getattr(batch, name) for name in STATIC_FIELDS if name != "discount"} | {"discount": discount}
-        slots = batch.mask.shape[-1]
-        if slots not in self.static:
+        key = layout(batch)
+        if key not in self.static:
             rest = {f.name: None for f in fields(Batch) if f.name not in STATIC_FIELDS}
-            self.static[slots] = Batch(**{name: v.detach().clone() for name, v in values.items()},
-                                       **{**rest, "truncated": torch.zeros_like(batch.reward)})
-            return self.static[slots]
-        static = self.static[slots]
+            self.static[key] = Batch(**{name: v.detach().clone() for name, v in values.items()},
+                                     **{**rest, "truncated": torch.zeros_like(batch.reward), "groups": batch.groups})
+            return self.static[key]
+        static = self.static[key]
         for name, value in values.items():
             target = getattr(static, name)
             if target.shape != value.shape:

@@ -24,7 +24,7 @@ from scenes.layout import NUM_ARMS
 
 
 SYMMETRY_MODES = ("none", "actor", "critic", "both")
-ATTENTION_MODES = ("auto", "sdpa", "matmul", "blocked")
+ATTENTION_MODES = ("auto", "sdpa", "matmul", "blocked", "broadcast")
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,9 @@ class NetworkConfig:
     it is the faster one on the CPU and on CUDA, fused ``scaled_dot_product_attention`` above), sdpa or
     matmul (either one at every size), or blocked (:func:`blocked_attention`: groups of rows as one
     ~128-token product per head, on the tensor cores, no copies of q, k, v; on an H200 faster at 2 slots,
-    slower at 8: benchmarks/RESULTS.md). The same function: a speed choice."""
+    slower at 8: benchmarks/RESULTS.md), or broadcast (:func:`broadcast_attention`: the scores and the
+    weighted sum as broadcast products and sums over q, k, v's views, no batched GEMM and no copy of
+    q, k, v). The same function: a speed choice."""
     hide_partner: bool = False
     """Human-robot mode (paper Sec. IV-D): the actor sees its partner arm's state as zeros. Applied
     to each of the actor's passes after the mirror map, so in the shared actor's mirrored pass too
@@ -179,6 +181,22 @@ def attention_group(rows: int, slots: int) -> int:
     return group
 
 
+def broadcast_attention(qkv: torch.Tensor, attend: torch.Tensor, heads: int) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d) + mask) v for K <= 8 slots as elementwise products and sums: the
+    scores (N, K, K, H) are sum_d q[n, i, h, d] k[n, j, h, d] and the output sum_j p v, read from the
+    qkv layer's output through views in its own (N, K, H, d) layout. No tiny per-(row, head) GEMM
+    (which cuBLAS runs without the tensor cores) and no permuted copy in or out; under torch.compile
+    each product fuses with its sum. The (N, K, K, H, d) product costs K x the memory of q.
+
+    qkv (N, K, 3W); attend (N, K) bool; returns (N, K, W)."""
+    n, k, three_w = qkv.shape
+    w = three_w // 3
+    q, key, v = qkv.view(n, k, 3, heads, w // heads).unbind(2)
+    scores = (q.unsqueeze(2) * key.unsqueeze(1)).sum(-1) * (w // heads) ** -0.5  # (N, Kq, Kk, H)
+    p = scores.masked_fill(~attend[:, None, :, None], float("-inf")).softmax(2)
+    return (p.unsqueeze(-1) * v.unsqueeze(1)).sum(2).view(n, k, w)
+
+
 class MaskedSelfAttention(nn.Module):
     """Multi-head self-attention whose keys are restricted to active slots."""
 
@@ -197,6 +215,8 @@ class MaskedSelfAttention(nn.Module):
         if self.mode == "blocked":
             bias = block_bias(attend, attention_group(n, k), x.dtype) if bias is None else bias
             return blocked_attention(self.qkv(x), bias, self.heads, self.out)
+        if self.mode == "broadcast":
+            return self.out(broadcast_attention(self.qkv(x), attend, self.heads))
         q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
         if attention_by_hand(self.mode, k):  # the same softmax(q k^T / sqrt(d)) v
             scores = (q @ key.transpose(-2, -1)) * (q.shape[-1] ** -0.5)

@@ -60,6 +60,8 @@ class Batch:
     discount: torch.Tensor | None = None  # (B,) gamma^k of an n-step target over k steps (None: gamma)
     relabelled: torch.Tensor | None = None  # (B,) bool, goals replaced by relabelling (None: none)
     cost: torch.Tensor | None = None  # (B,) goal-free part taken off the reward (the env's safety cost; None: 0)
+    groups: tuple[tuple[int, int, int], ...] | None = None
+    """(start, end, slots): row ranges the networks run at their own slot count (None: every row at K)."""
 
 
 class ReplayBuffer:
@@ -89,6 +91,8 @@ class ReplayBuffer:
         self.slot_extent = z((), dtype=torch.long)
         """1 + the last active slot of any transition ever stored (0-d, on the device): every stored
         row's active slots lie in the first ``slot_extent`` (the learner runs only those)."""
+        self.extent = z(rows, n, dtype=torch.uint8)
+        """Per transition: 1 + its last active slot, at least 1 (the slots its own row needs)."""
 
     @property
     def filled(self) -> int:
@@ -117,6 +121,7 @@ class ReplayBuffer:
         self.valid[r] = valid
         self.gap[r] = gap
         torch.maximum(self.slot_extent, slot_extent(mask), out=self.slot_extent)
+        self.extent[r] = row_extent(mask).clamp(min=1).to(torch.uint8)
         if cost is None:
             self.cost[r].zero_()
         else:
@@ -151,15 +156,25 @@ class ReplayBuffer:
         self._t = torch.zeros_like(self._t)
         self._episodes = self._episodes + begun.long()
 
-    def sample_indices(self, batch_size: int, generator: torch.Generator | None = None):
-        """(row, world) of ``batch_size`` transitions drawn uniformly from the valid ones of the filled rows.
+    def extent_counts(self) -> torch.Tensor:
+        """(K + 1,) long on the device: valid stored transitions per :attr:`extent` (entry 0 is 0)."""
+        extent = self.extent[: self.filled].reshape(-1).long()
+        counts = torch.zeros(self.mask.shape[-1] + 1, dtype=torch.long, device=self.device)
+        return counts.scatter_add_(0, extent, self.valid[: self.filled].reshape(-1).long())
+
+    def sample_indices(self, batch_size: int, generator: torch.Generator | None = None, extent: int | None = None):
+        """(row, world) of ``batch_size`` transitions drawn uniformly from the valid ones of the filled
+        rows (with ``extent``: from those whose :attr:`extent` is that).
 
         The k-th valid entry (k uniform in [0, valid count)) is found by a binary search in the prefix
         sum of the valid flags: exact, on the device. If no transition is valid at all (every world
         went non-finite) entry 0 is returned, and the learner's non-finite guard skips that update."""
         if self.added == 0:
             raise RuntimeError("ReplayBuffer.sample on an empty buffer")
-        counts = torch.cumsum(self.valid[: self.filled].reshape(-1), 0)  # (filled x N,) valid entries so far
+        valid = self.valid[: self.filled]
+        if extent is not None:
+            valid = valid & (self.extent[: self.filled] == extent)
+        counts = torch.cumsum(valid.reshape(-1), 0)  # (filled x N,) valid entries so far
         u = torch.rand(batch_size, device=self.device, generator=generator, dtype=torch.float64)
         k = torch.minimum((u * counts[-1]).long(), counts[-1] - 1)  # in [0, valid count)
         flat = torch.searchsorted(counts, k, right=True).clamp(max=counts.numel() - 1)
@@ -168,6 +183,13 @@ class ReplayBuffer:
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         row, world = self.sample_indices(batch_size, generator)
         return self.gather(row, world)
+
+    def sample_groups(self, groups: tuple[tuple[int, int], ...], generator: torch.Generator | None = None) -> Batch:
+        """One batch of ``rows`` transitions of each (extent, rows) group, drawn uniformly among the
+        valid transitions of that extent, the groups one after another."""
+        drawn = [self.sample_indices(rows, generator, extent) for extent, rows in groups if rows > 0]
+        drawn = drawn or [self.sample_indices(0, generator)]
+        return self.gather(torch.cat([row for row, _ in drawn]), torch.cat([world for _, world in drawn]))
 
     def gather(self, row: torch.Tensor, world: torch.Tensor) -> Batch:
         return Batch(tokens=self.tokens[row, world], next_tokens=self.next_tokens[row, world],
@@ -192,14 +214,17 @@ class ReplayBuffer:
         return {"rows": self.rows, "num_envs": self.num_envs}
 
 
+def row_extent(mask: torch.Tensor) -> torch.Tensor:
+    """(...,) long: 1 + the index of each row's last active slot of ``mask`` (..., K) (0: none)."""
+    position = torch.arange(1, mask.shape[-1] + 1, device=mask.device)
+    return torch.where(mask > 0.5, position, 0).amax(-1)
+
+
 def slot_extent(mask: torch.Tensor) -> torch.Tensor:
     """0-d long: 1 + the index of the last active slot of any row of ``mask`` (..., K) (0: none).
 
     An upper bound of every row's active slots that never drops one, prefix or not."""
-    k = mask.shape[-1]
-    position = torch.arange(1, k + 1, device=mask.device)
-    return torch.where(mask > 0.5, position, 0).amax() if mask.numel() else torch.zeros((), dtype=torch.long,
-                                                                                      device=mask.device)
+    return row_extent(mask).amax() if mask.numel() else torch.zeros((), dtype=torch.long, device=mask.device)
 
 
 def trim_slots(batch: Batch, slots: int) -> Batch:

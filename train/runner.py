@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import random
 import signal
 import time
 from dataclasses import dataclass
@@ -39,7 +40,7 @@ from .distributed import CurriculumSync, Distributed, learner_tensors
 from .evaluation.periodic import PeriodicEvaluation, fixed_task
 from .logger import Logger
 from .replay import ReplayBuffer, slot_extent
-from .sac import SAC
+from .sac import SAC, slot_plan
 
 CHECKPOINT_NAME = "checkpoint.pt"
 BEST_NAME = "best.pt"
@@ -219,6 +220,9 @@ class Runner:
         self.learned = False
         """Whether this process has run an iteration's updates (a resumed run's replay starts empty)."""
         self._update_credit = 0.0  # updates owed but not yet run (:meth:`updates_due`)
+        self._extent_counts: tuple[list[int], list[int] | None] | None = None
+        """Stored transitions per slot extent, of the replay and the demo replay: read once per
+        iteration (:meth:`slot_plans`)."""
         self._losses: dict[str, torch.Tensor] = {}  # the last update's
 
     def run(self) -> dict:
@@ -344,7 +348,22 @@ class Runner:
     def update(self) -> dict[str, torch.Tensor]:
         """One learner update from the replay (the algorithm makes its own batch: :meth:`SAC.update`)."""
         demos = self.demos if self.demos is not None and self.demos.added > 0 else None  # none collected yet
-        return self.agent.update(self.replay, self.generator, slots=self.slots, demos=demos)
+        plans = self.slot_plans(demos) if self.agent.config.slot_groups else None
+        return self.agent.update(self.replay, self.generator, slots=self.slots, demos=demos, plans=plans)
+
+    def slot_plans(self, demos) -> tuple:
+        """(online, demo) row groups of the next update (:func:`train.sac.slot_plan`) from the stored
+        counts per extent (one host read per iteration) and a uniform draw seeded by the update count."""
+        if self._extent_counts is None:
+            self._extent_counts = (self.replay.extent_counts().tolist(),
+                                   None if demos is None else demos.extent_counts().tolist())
+        online_counts, demo_counts = self._extent_counts
+        cfg = self.agent.config
+        n_demo = self.agent.demo_rows() if demos is not None else 0
+        draw = random.Random(self.train.seed * 1_000_003 + self.agent.updates)
+        online = slot_plan(online_counts, cfg.batch_size - n_demo, cfg.slot_group_quanta, draw.random())
+        demo = slot_plan(demo_counts, n_demo, cfg.slot_group_quanta, draw.random()) if n_demo else ()
+        return online, demo
 
     def collect_demos(self, obs):
         """Top the demo replay up with the expert (:func:`train.demos.collect_demos`) in the outside
@@ -389,6 +408,7 @@ class Runner:
         """The iteration's updates (:meth:`updates_due`); the last one's losses (the previous
         iteration's when none ran)."""
         self.learned = True
+        self._extent_counts = None  # the replay grew: read its counts again
         for _ in range(self.updates_due()):
             self._losses = self.update()
             if self.first_losses is None:

@@ -99,6 +99,12 @@ class SACConfig:
     demo_fraction: float = 0.5
     """With a demo replay (``TrainConfig.demos``): this share of every batch's rows comes from it
     (``round(fraction x batch_size)`` rows exactly), the rest from the online replay."""
+    slot_groups: bool = True
+    """Each row runs at its own slot count (:func:`slot_plan`): a batch is drawn as groups of rows of
+    one slot extent each, whose sizes follow the stored counts in expectation, and the networks run
+    once per group on its first slots only (False: every row at the largest extent stored)."""
+    slot_group_quanta: int = 16
+    """Group sizes are multiples of batch rows / this (fewer distinct batch layouts, each a CUDA graph)."""
     demo_relabel_fraction: float | None = None
     """Share of the demo rows given hindsight goals (None: ``RelabelConfig.fraction``, as the online
     rows). Relabelling an expert's rows trades its successes (terminal rows) for other goals: at 0.8,
@@ -128,7 +134,7 @@ class SACConfig:
         if self.demo_relabel_fraction is not None and not 0.0 <= self.demo_relabel_fraction <= 1.0:
             raise ValueError(f"SACConfig.demo_relabel_fraction must be in [0, 1] or None, got "
                              f"{self.demo_relabel_fraction}")
-        for name in ("batch_size", "actor_every", "n_step"):
+        for name in ("batch_size", "actor_every", "n_step", "slot_group_quanta"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SACConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -157,6 +163,41 @@ def resolve_update_mode(config: SACConfig, device: torch.device, distributed: bo
     return "cuda_graph", "auto: one CUDA device"
 
 
+def slot_plan(counts: list[int], rows: int, quanta: int, u: float) -> tuple[tuple[int, int], ...]:
+    """((extent, rows), ...) of a batch part of ``rows`` rows drawn by slot extent, from ``counts``
+    (stored transitions per extent, index = extent) and a uniform ``u`` in [0, 1).
+
+    The boundaries between groups are the cumulative shares of the stored counts, rounded to a
+    multiple of rows / ``quanta`` up or down at random (systematic rounding: floor(x + u)), so each
+    group's expected size is exactly its share of ``rows`` and, each group being drawn uniformly
+    within its extent, every stored transition is drawn as often, in expectation, as by a uniform
+    draw of ``rows`` from them all. Exact when ``quanta`` divides ``rows``; groups of 0 rows are left out."""
+    total = sum(counts)
+    if total <= 0:  # nothing valid stored: every row at the largest extent (the non-finite guard skips it)
+        return ((len(counts) - 1, rows),) if rows else ()
+    last = max(i for i, c in enumerate(counts) if c > 0)
+    groups, start, cumulative = [], 0, 0
+    for extent, count in enumerate(counts):
+        if count <= 0:
+            continue
+        cumulative += count
+        end = rows if extent == last else (math.floor(cumulative * quanta / total + u) * rows) // quanta
+        if end > start:
+            groups.append((extent, end - start))
+        start = max(start, end)
+    return tuple(groups)
+
+
+def per_group(net, groups: tuple[tuple[int, int, int], ...] | None, tokens: torch.Tensor, mask: torch.Tensor,
+              *rows: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``net(tokens, mask, *rows)`` with each (start, end, slots) group of rows on its first slots
+    only, the outputs (a tuple) concatenated in row order; ``groups`` None: one call on every row."""
+    if groups is None:
+        return net(tokens, mask, *rows)
+    outs = [net(tokens[a:b, :k], mask[a:b, :k], *(r[a:b] for r in rows)) for a, b, k in groups]
+    return tuple(torch.cat(parts) for parts in zip(*outs))
+
+
 def td_error_loss(q: torch.Tensor, target: torch.Tensor, huber_delta: float) -> torch.Tensor:
     if huber_delta > 0.0:
         return F.huber_loss(q, target, delta=huber_delta)
@@ -166,8 +207,8 @@ def td_error_loss(q: torch.Tensor, target: torch.Tensor, huber_delta: float) -> 
 def critic_target(batch: Batch, policy: Policy, target_critic: Critic, alpha: torch.Tensor, gamma: float) -> torch.Tensor:
     """(B,) r + γ (1 - terminated) (min_j Q̄'_j(s', a') - α log π(a'|s')), a' ~ π(s'); no gradient."""
     with torch.no_grad():
-        next_action, next_log_pi = policy(batch.next_tokens, batch.mask)
-        q1, q2 = target_critic(batch.next_tokens, batch.mask, next_action)
+        next_action, next_log_pi = per_group(policy, batch.groups, batch.next_tokens, batch.mask)
+        q1, q2 = per_group(target_critic, batch.groups, batch.next_tokens, batch.mask, next_action)
         next_value = torch.minimum(q1, q2) - alpha * next_log_pi
         discount = gamma if batch.discount is None else batch.discount
         return batch.reward + discount * (1.0 - batch.terminated) * next_value
@@ -177,19 +218,20 @@ def critic_loss(batch: Batch, policy: Policy, critic: Critic, target_critic: Cri
                 gamma: float, huber_delta: float) -> tuple[torch.Tensor, dict]:
     """Eq. 1 (with Eq. 3 inside ``critic`` when it is symmetric): loss of both twins."""
     target = critic_target(batch, policy, target_critic, alpha, gamma)
-    q1, q2 = critic(batch.tokens, batch.mask, batch.action)
+    q1, q2 = per_group(critic, batch.groups, batch.tokens, batch.mask, batch.action)
     loss = td_error_loss(q1, target, huber_delta) + td_error_loss(q2, target, huber_delta)
     return loss, {"q": q1.detach().mean(), "target_q": target.mean()}
 
 
 def actor_loss(tokens: torch.Tensor, mask: torch.Tensor, policy: Policy, critic: Critic,
-               alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+               alpha: torch.Tensor, groups: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 2 (with Eq. 4 inside ``policy`` when it is shared): mean of α log π(a|s) - min_j Q̄_j(s, a).
 
-    Returns the loss and log π (B,) of the sampled actions (for :func:`alpha_loss`).
+    Returns the loss and log π (B,) of the sampled actions (for :func:`alpha_loss`); ``groups``:
+    the batch's row groups (:func:`per_group`).
     """
-    action, log_pi = policy(tokens, mask)
-    q1, q2 = critic(tokens, mask, action)
+    action, log_pi = per_group(policy, groups, tokens, mask)
+    q1, q2 = per_group(critic, groups, tokens, mask, action)
     return (alpha * log_pi - torch.minimum(q1, q2)).mean(), log_pi
 
 
@@ -279,9 +321,11 @@ OPTIMIZER_NAMES = ("actor_optimizer", "critic_optimizer", "alpha_optimizer")
 
 def concat_batches(first: Batch, second: Batch) -> Batch:
     """The rows of ``first`` then ``second`` as one batch (a field None in both stays None; a part
-    whose ``relabelled`` is None had none relabelled)."""
-    values = {}
+    whose ``relabelled`` is None had none relabelled; row groups are not kept)."""
+    values = {"groups": None}
     for f in dataclasses.fields(Batch):
+        if f.name == "groups":
+            continue
         a, b = getattr(first, f.name), getattr(second, f.name)
         if f.name == "relabelled" and (a is None) != (b is None):
             none = lambda part: torch.zeros(part.reward.shape[0], dtype=torch.bool, device=part.reward.device)  # noqa: E731
@@ -332,6 +376,8 @@ class SAC:
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.lr, **fused, **graphed)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.lr, **graphed)
         self.updates = 0
+        self._row_orders: dict[tuple, torch.Tensor] = {}
+        """Slot plan -> the row order that puts its groups of one extent together (on the device)."""
         self.guard = NonFiniteGuard(self)
         """Skips (undoes) non-finite updates and counts them."""
         self.distributed = distributed or Distributed()
@@ -378,38 +424,72 @@ class SAC:
         optimizer.step()
 
     def make_batch(self, replay: ReplayBuffer, generator: torch.Generator | None = None,
-                   demos: ReplayBuffer | None = None) -> Batch:
+                   demos: ReplayBuffer | None = None, plans: tuple | None = None) -> Batch:
         """The batch one update learns from: ``batch_size`` stored transitions, hindsight goals on
         ``relabel.fraction`` of them (rewards recomputed by the env's rule), then n-step returns with
         their ``discount`` γ^k. With ``demos`` (a demo replay), ``demo_rows`` of the rows come from it,
-        made by the same rule from their own replay; they follow the online rows. No host sync
+        made by the same rule from their own replay; they follow the online rows. ``plans``: the
+        (online, demo) :func:`slot_plan` groups, drawn group by group; the rows then come ordered by
+        slot extent, trimmed to the largest, with their row groups (``Batch.groups``). No host sync
         (``replay.filled`` is a host int)."""
         n_demo = self.demo_rows() if demos is not None else 0
-        batch = self._part(replay, self.config.batch_size - n_demo, generator)
-        if n_demo == 0:
+        online, demo = plans if plans is not None else (None, None)
+        batch = self._part(replay, self.config.batch_size - n_demo, generator, groups=online)
+        if n_demo:
+            batch = concat_batches(batch, self._part(demos, n_demo, generator, self.demo_relabel_config, demo))
+        if plans is None:
             return batch
-        return concat_batches(batch, self._part(demos, n_demo, generator, self.demo_relabel_config))
+        return self._by_extent(batch, online + (demo if n_demo else ()))
+
+    def _by_extent(self, batch: Batch, groups: tuple[tuple[int, int], ...]) -> Batch:
+        """``batch`` (rows in ``groups`` order, (extent, rows) each) with the rows of one extent
+        together, extents ascending, cut to the largest extent and its ``groups`` set."""
+        extents = sorted({extent for extent, _ in groups})
+        starts = [0]
+        for _, rows in groups:
+            starts.append(starts[-1] + rows)
+        order = [range(starts[i], starts[i + 1]) for e in extents for i, (x, _) in enumerate(groups) if x == e]
+        if [extent for extent, _ in groups] != sorted(extent for extent, _ in groups):
+            key = tuple(groups)
+            if key not in self._row_orders:
+                self._row_orders[key] = torch.tensor([r for part in order for r in part], device=self.device)
+            index = self._row_orders[key]
+            batch = dataclasses.replace(batch, **{f.name: getattr(batch, f.name)[index] for f in dataclasses.fields(Batch)
+                                                  if isinstance(getattr(batch, f.name), torch.Tensor)})
+        row_groups, start = [], 0
+        for e in extents:
+            end = start + sum(rows for extent, rows in groups if extent == e)
+            row_groups.append((start, end, e))
+            start = end
+        batch = dataclasses.replace(trim_slots(batch, extents[-1]), groups=tuple(row_groups))
+        if self.device.type == "cpu":  # a host read is cheap here: refuse a group that would drop an active slot
+            for a, b, k in batch.groups:
+                self._check_slots(batch.mask[a:b], k)
+        return batch
 
     def demo_rows(self) -> int:
         """Rows of each batch drawn from the demo replay (when there is one)."""
         return round(self.config.demo_fraction * self.config.batch_size)
 
     def _part(self, replay: ReplayBuffer, rows: int, generator: torch.Generator | None,
-              relabel_config: RelabelConfig | None = None) -> Batch:
+              relabel_config: RelabelConfig | None = None, groups: tuple | None = None) -> Batch:
         cfg = self.config
-        batch = replay.sample(rows, generator)
+        if groups is not None and sum(n for _, n in groups) != rows:
+            raise ValueError(f"SAC: the slot plan {groups} holds {sum(n for _, n in groups)} rows, the part {rows}")
+        batch = replay.sample(rows, generator) if groups is None else replay.sample_groups(groups, generator)
         batch = relabel(batch, replay, relabel_config or self.relabel_config, self.task, self.scene, generator)
         return n_step(batch, replay, cfg.n_step, cfg.gamma, self.task)
 
     def update(self, replay: ReplayBuffer, generator: torch.Generator | None = None,
-               slots: int | None = None, demos: ReplayBuffer | None = None) -> dict[str, torch.Tensor]:
+               slots: int | None = None, demos: ReplayBuffer | None = None,
+               plans: tuple | None = None) -> dict[str, torch.Tensor]:
         """One update of Alg. 1 from ``replay`` (and ``demos``): :meth:`make_batch`, then
         :meth:`update_batch` on its first ``slots`` token slots (None: all). Every stored row's active
         slots lie in the first ``replay.slot_extent``, and inactive slots change no output, so any
         ``slots`` at or above it gives the same update (up to float reassociation) for a fraction of
-        the work."""
-        batch = self.make_batch(replay, generator, demos)
-        if slots is not None and slots < batch.mask.shape[-1]:
+        the work. With ``plans`` (:meth:`make_batch`) each row group runs at its own extent instead."""
+        batch = self.make_batch(replay, generator, demos, plans)
+        if plans is None and slots is not None and slots < batch.mask.shape[-1]:
             self._check_slots(batch.mask, slots)
             batch = trim_slots(batch, slots)
         return self.update_batch(batch)
@@ -447,7 +527,7 @@ class SAC:
         if with_actor:
             self.critic.requires_grad_(False)  # the actor's gradient must not touch the critic
             with self._autocast():
-                pi_loss, log_pi = actor_loss(batch.tokens, batch.mask, self._policy, self._critic, alpha)
+                pi_loss, log_pi = actor_loss(batch.tokens, batch.mask, self._policy, self._critic, alpha, batch.groups)
             self.critic.requires_grad_(True)
             self._step(self.actor_optimizer, pi_loss, self.policy.parameters())
             a_loss = alpha_loss(self.log_alpha, log_pi.float(), self.target_entropy)
