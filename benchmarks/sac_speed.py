@@ -28,6 +28,8 @@ from train.cli import build_configs, build_runner, parse_args
 from train.replay import trim_slots
 
 GRAPH = ["--update-mode", "cuda_graph"]
+REFERENCE_CRITIC = ["--network.critic-trunk", "shared", "--network.feedforward", "256"]
+"""The reference's network size: one critic trunk for both twins, feed-forward = width."""
 VARIANTS = {
     "fp32-all": ["--tf32", "off"],  # eager fp32 (with --all-slots: every slot, no slot trimming)
     "fp32": ["--tf32", "off"],
@@ -48,6 +50,8 @@ VARIANTS = {
     "cuda_graph+compile+broadcast": GRAPH + ["--compile", "--attention", "broadcast"],
     "cuda_graph+bf16+fused+broadcast": GRAPH + ["--bf16", "--fused-adam", "--attention", "broadcast"],
     "cuda_graph+no_groups": GRAPH + ["--sac.slot-groups", "off"],
+    "cuda_graph+ref+bf16+fused": GRAPH + REFERENCE_CRITIC + ["--bf16", "--fused-adam"],
+    "cuda_graph+ref+bf16+fused+broadcast": GRAPH + REFERENCE_CRITIC + ["--bf16", "--fused-adam", "--attention", "broadcast"],
     "cuda_graph+bf16": GRAPH + ["--bf16"],
     "cuda_graph+fused": GRAPH + ["--fused-adam"],
     "cuda_graph+bf16+fused": GRAPH + ["--bf16", "--fused-adam"],

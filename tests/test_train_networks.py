@@ -253,3 +253,46 @@ def test_blocked_attention_keeps_rows_apart():
     x2[1] += 5.0
     y2 = layer(x2, attend)
     assert torch.equal(y[0], y2[0]) and not torch.allclose(y[1], y2[1])
+
+
+def test_the_shared_trunk_critic_is_mirror_invariant_with_separate_heads():
+    """``critic_trunk="shared"`` (the reference's CriticTwin): one encoder, two heads. Symmetrised it
+    is invariant under M; its twins differ and each head's gradient reaches its own head only; it
+    holds one encoder where the twin critic holds two (an independent count of the parameters)."""
+    from train.networks import SharedTrunkTwinQ, TwinQ
+
+    torch.manual_seed(0)
+    _, critic = build_networks(replace(SMALL, symmetry="both", critic_trunk="shared"))
+    critic = critic.double()
+    assert isinstance(critic.twin, SharedTrunkTwinQ)
+    tokens, mask, action = (x.double() for x in random_batch(6))
+    q1, q2 = critic(tokens, mask, action)
+    m1, m2 = critic(mirror_tokens(tokens), mask, mirror_actions(action))
+    assert (q1 - m1).abs().max() <= 1e-9 and (q2 - m2).abs().max() <= 1e-9
+    assert (q1 - q2).abs().max() > 1e-3  # two twins, not one
+    q1.sum().backward()
+    twin = critic.twin
+    assert all(p.grad is None or not p.grad.any() for p in twin.head2.parameters())
+    assert all(p.grad is not None and p.grad.any() for p in twin.head1.parameters())
+    assert twin.encoder.embed[0].weight.grad.any()
+    count = lambda module: sum(p.numel() for p in module.parameters())  # noqa: E731
+    separate = TwinQ(SMALL)
+    assert count(twin) == count(separate) - count(separate.q2.encoder)
+    with pytest.raises(ValueError, match="NetworkConfig.critic_trunk must be one of"):
+        NetworkConfig(critic_trunk="one")
+
+
+def test_a_checkpoint_from_before_the_critic_trunk_resumes_as_twin():
+    """Checkpoints without ``network.critic_trunk`` ran two whole Q networks: read as "twin" (and a
+    resume cannot switch a checkpoint's critic to the shared trunk)."""
+    from dataclasses import asdict
+
+    from train.checkpoint import CheckpointError, check_resumable, upgrade_configs
+
+    saved = asdict(NetworkConfig(width=32))
+    del saved["critic_trunk"]
+    old = {"configs": upgrade_configs({"network": saved})}
+    assert old["configs"]["network"]["critic_trunk"] == "twin"
+    check_resumable("old.pt", old, {"network": NetworkConfig(width=32)})
+    with pytest.raises(CheckpointError, match="network.critic_trunk 'twin' -> 'shared'"):
+        check_resumable("old.pt", old, {"network": NetworkConfig(width=32, critic_trunk="shared")})

@@ -107,13 +107,22 @@ REMOVED_FIELDS = {("env", "task", "air_goal_rule"): "episode", ("env", "curricul
 value reads as today's configs; one that used the removed option cannot be rebuilt."""
 
 
+ADDED_FIELDS = {("network", "critic_trunk"): "twin"}
+"""Fields of a :data:`FIXED` section added since checkpoints were first written -> the value every
+checkpoint without the field ran with (the networks they hold need it)."""
+
+
 def upgrade_configs(configs: dict) -> dict:
     """Saved configs in today's layout, in place: checkpoints before 2026-12-20 kept the symmetry
-    mode in the train section (``TrainConfig.symmetry``), now ``NetworkConfig.symmetry``, and may
-    hold :data:`REMOVED_FIELDS` (dropped when they hold the surviving value, else CheckpointError)."""
+    mode in the train section (``TrainConfig.symmetry``), now ``NetworkConfig.symmetry``; they may
+    lack :data:`ADDED_FIELDS` (set to the value they ran with) and may hold :data:`REMOVED_FIELDS`
+    (dropped when they hold the surviving value, else CheckpointError)."""
     train = configs.get("train") or {}
     if "symmetry" in train:
         configs.setdefault("network", {}).setdefault("symmetry", train.pop("symmetry"))
+    for (section, name), value in ADDED_FIELDS.items():
+        if configs.get(section):
+            configs[section].setdefault(name, value)
     for (top, section, name), kept in REMOVED_FIELDS.items():
         values = (configs.get(top) or {}).get(section) or {}
         if name not in values:

@@ -25,6 +25,7 @@ from scenes.layout import NUM_ARMS
 
 SYMMETRY_MODES = ("none", "actor", "critic", "both")
 ATTENTION_MODES = ("auto", "sdpa", "matmul", "blocked", "broadcast")
+CRITIC_TRUNKS = ("twin", "shared")
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ class NetworkConfig:
     layers: int = 3
     """Self-attention blocks."""
     feedforward: int = 512
-    """Hidden width of each block's feed-forward layer."""
+    """Hidden width of each block's feed-forward layer (the reference's is the width, 256)."""
     head_hidden: int = 256
     """Hidden width of the MLP after pooling."""
     log_std_range: tuple[float, float] = (-5.0, 2.0)
@@ -59,6 +60,9 @@ class NetworkConfig:
     slower at 8: benchmarks/RESULTS.md), or broadcast (:func:`broadcast_attention`: the scores and the
     weighted sum as broadcast products and sums over q, k, v's views, no batched GEMM and no copy of
     q, k, v). The same function: a speed choice."""
+    critic_trunk: str = "twin"
+    """twin: the twin critics are two whole Q networks (encoder and head each); shared: one encoder
+    feeds both heads (the reference's ``CriticTwin``: half the critic's Transformer arithmetic)."""
     hide_partner: bool = False
     """Human-robot mode (paper Sec. IV-D): the actor sees its partner arm's state as zeros. Applied
     to each of the actor's passes after the mirror map, so in the shared actor's mirrored pass too
@@ -71,6 +75,8 @@ class NetworkConfig:
         for name in ("width", "heads", "layers", "feedforward", "head_hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.critic_trunk not in CRITIC_TRUNKS:
+            raise ValueError(f"NetworkConfig.critic_trunk must be one of {CRITIC_TRUNKS}, got {self.critic_trunk!r}")
         if self.attention not in ATTENTION_MODES:
             raise ValueError(f"NetworkConfig.attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
         if self.width % self.heads:
@@ -342,3 +348,24 @@ class TwinQ(nn.Module):
 
     def forward(self, tokens, mask, action) -> tuple[torch.Tensor, torch.Tensor]:
         return self.q1(tokens, mask, action), self.q2(tokens, mask, action)
+
+
+class SharedTrunkTwinQ(nn.Module):
+    """Twin Q heads on one shared encoder (``NetworkConfig.critic_trunk="shared"``): the heads are
+    separate parameters, so the twins still differ, while the Transformer runs once."""
+
+    def __init__(self, config: NetworkConfig, success_distance: float | None = None):
+        super().__init__()
+        self.encoder = TokenEncoder(spaces.TOKEN_DIM + spaces.ACTION_DIM, config, "mean", success_distance)
+        self.head1, self.head2 = (nn.Sequential(nn.Linear(config.width, config.head_hidden), nn.ReLU(),
+                                                nn.Linear(config.head_hidden, 1)) for _ in range(2))
+
+    def forward(self, tokens, mask, action) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat((tokens, action.unsqueeze(1).expand(-1, tokens.shape[1], -1)), -1)
+        features = self.encoder(x, mask)
+        return head_output(self.head1, features).squeeze(-1), head_output(self.head2, features).squeeze(-1)
+
+
+def twin_q(config: NetworkConfig, success_distance: float | None = None) -> nn.Module:
+    """The twin critics of ``config.critic_trunk``: (tokens, mask, action) -> (q1, q2), each (N,)."""
+    return (SharedTrunkTwinQ if config.critic_trunk == "shared" else TwinQ)(config, success_distance)

@@ -18,7 +18,7 @@ from torch import nn
 from bimanual_newton.mirror import mirror_actions, mirror_tokens
 from scenes import spaces
 
-from .networks import SYMMETRY_MODES, Actor, NetworkConfig, TwinQ, tanh_gaussian
+from .networks import SYMMETRY_MODES, Actor, NetworkConfig, tanh_gaussian, twin_q
 
 __all__ = ["SYMMETRY_MODES", "Critic", "Policy", "build_networks"]
 
@@ -30,7 +30,7 @@ class Critic(nn.Module):
     def __init__(self, config: NetworkConfig, symmetric: bool, success_distance: float | None = None):
         super().__init__()
         self.symmetric = symmetric
-        self.twin = TwinQ(config, success_distance)
+        self.twin = twin_q(config, success_distance)
 
     def forward(self, tokens, mask, action) -> tuple[torch.Tensor, torch.Tensor]:
         if not self.symmetric:
