@@ -197,6 +197,29 @@ def test_which_attention_kernel_runs(monkeypatch, mode, slots, fused):
     assert bool(calls) == fused
 
 
+def test_auto_attention_is_broadcast_on_cuda_up_to_3_slots_and_when_compiled(monkeypatch):
+    """The rule ``auto`` follows (measured inside the update on an H200: benchmarks/RESULTS.md): on CUDA
+    broadcast at 2-3 slots, by hand at 4-8, fused above; the CPU by hand up to 8; under torch.compile
+    broadcast up to 8. Then which code runs: counted by wrapping broadcast_attention."""
+    from train import networks
+    from train.networks import attention_kind
+
+    assert [attention_kind("auto", k, "cuda") for k in (2, 3, 4, 8, 9)] == \
+        ["broadcast", "broadcast", "by_hand", "by_hand", "sdpa"]
+    assert [attention_kind("auto", k, "cpu") for k in (2, 3, 8, 9)] == ["by_hand", "by_hand", "by_hand", "sdpa"]
+    assert attention_kind("matmul", 2, "cuda") == "by_hand" and attention_kind("sdpa", 2, "cuda") == "sdpa"
+    calls = []
+    broadcast = networks.broadcast_attention
+    monkeypatch.setattr(networks, "broadcast_attention", lambda *a: calls.append(1) or broadcast(*a))
+    layer = MaskedSelfAttention(16, 2, "auto")
+    layer(torch.randn(3, 5, 16), torch.ones(3, 5, dtype=torch.bool))
+    assert not calls
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    assert attention_kind("auto", 8, "cpu") == "broadcast" and attention_kind("auto", 9, "cpu") == "sdpa"
+    layer(torch.randn(3, 5, 16), torch.ones(3, 5, dtype=torch.bool))
+    assert calls
+
+
 def test_a_resume_may_change_how_attention_is_computed_only():
     from train.checkpoint import config_changes
 

@@ -142,7 +142,7 @@ def test_run_stops_after_k_nonfinite_updates_in_a_row(tmp_path):
     runner = tiny_toy_runner(tmp_path / "run", 50)
     runner.train = dataclassed(runner.train, max_nonfinite_streak=5, log_every=1)
     clean = runner.agent.make_batch
-    runner.agent.make_batch = lambda replay, generator, demos=None: poisoned(clean(replay, generator, demos))
+    runner.agent.make_batch = lambda replay, generator, demos=None, plans=None: poisoned(clean(replay, generator, demos, plans))
     with pytest.raises(NonFiniteLosses, match=r"updates in a row had a non-finite loss .*max_nonfinite_streak 5"):
         runner.run()
     assert runner.iteration < 50

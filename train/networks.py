@@ -53,8 +53,9 @@ class NetworkConfig:
     position_scale: float = 10.0
     """Positions and finger widths enter the networks in units of 1 / this metre (10: decimetres)."""
     attention: str = "auto"
-    """How attention is computed: auto (the softmax by hand at up to ``BY_HAND_SLOTS`` token slots, where
-    it is the faster one on the CPU and on CUDA, fused ``scaled_dot_product_attention`` above), sdpa or
+    """How attention is computed: auto (:func:`attention_kind`: on CUDA broadcast up to ``BROADCAST_SLOTS``
+    token slots, the softmax by hand up to ``BY_HAND_SLOTS``, fused ``scaled_dot_product_attention``
+    above; on the CPU by hand up to ``BY_HAND_SLOTS``; under torch.compile broadcast up to it), sdpa or
     matmul (either one at every size), or blocked (:func:`blocked_attention`: groups of rows as one
     ~128-token product per head, on the tensor cores, no copies of q, k, v; on an H200 faster at 2 slots,
     slower at 8: benchmarks/RESULTS.md), or broadcast (:func:`broadcast_attention`: the scores and the
@@ -133,13 +134,26 @@ class TokenFeatures(nn.Module):
 
 
 BY_HAND_SLOTS = 8
-"""Up to this many token slots ``auto`` attention is the softmax by hand: the faster one there on an
-H100 at batch 4096 and on the CPU (benchmarks/RESULTS.md, "The learner")."""
+"""Up to this many token slots ``auto`` attention is the softmax by hand (or broadcast, below): the
+faster one there on an H100 at batch 4096 and on the CPU (benchmarks/RESULTS.md, "The learner")."""
+BROADCAST_SLOTS = 3
+"""Up to this many slots ``auto`` is :func:`broadcast_attention` on CUDA: inside the CUDA-graph update
+on an H200 44.2 vs 27.7 updates/s at 2 slots, 28.7 vs 25.4 at 3, even at 4, slower from 5
+(its K x K product grows with K^2); under torch.compile (which fuses each product with its sum)
+``auto`` is broadcast up to ``BY_HAND_SLOTS``."""
 
 
-def attention_by_hand(mode: str, slots: int) -> bool:
-    """Whether attention over ``slots`` keys runs as the softmax by hand (else the fused kernel)."""
-    return mode == "matmul" or (mode == "auto" and slots <= BY_HAND_SLOTS)
+def attention_kind(mode: str, slots: int, device_type: str) -> str:
+    """What computes attention over ``slots`` keys: by_hand, sdpa, blocked or broadcast."""
+    if mode == "matmul":
+        return "by_hand"
+    if mode != "auto":
+        return mode
+    if slots > BY_HAND_SLOTS:
+        return "sdpa"
+    if torch.compiler.is_compiling() or (device_type == "cuda" and slots <= BROADCAST_SLOTS):
+        return "broadcast"
+    return "by_hand"
 
 
 BLOCK_TOKENS = 128
@@ -218,13 +232,14 @@ class MaskedSelfAttention(nn.Module):
         n, k, w = x.shape
         if k == 1:  # softmax over one key (always attendable, see TokenEncoder) is 1: y = v
             return self.out(F.linear(x, self.qkv.weight[2 * w :], self.qkv.bias[2 * w :]))
-        if self.mode == "blocked":
+        kind = attention_kind(self.mode, k, x.device.type)
+        if kind == "blocked":
             bias = block_bias(attend, attention_group(n, k), x.dtype) if bias is None else bias
             return blocked_attention(self.qkv(x), bias, self.heads, self.out)
-        if self.mode == "broadcast":
+        if kind == "broadcast":
             return self.out(broadcast_attention(self.qkv(x), attend, self.heads))
         q, key, v = self.qkv(x).view(n, k, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        if attention_by_hand(self.mode, k):  # the same softmax(q k^T / sqrt(d)) v
+        if kind == "by_hand":  # the same softmax(q k^T / sqrt(d)) v
             scores = (q @ key.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
             y = scores.masked_fill(~attend[:, None, None, :], float("-inf")).softmax(-1) @ v
         else:
