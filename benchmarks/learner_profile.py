@@ -18,20 +18,22 @@ import torch
 
 from benchmarks.sac_speed import filled_runner
 
-KINDS = (
-    ("gemm_tensor_cores", ("xmma_gemm", "s1688gemm", "s16816gemm", "sm90_xmma", "cutlass", "wgmma", "nvjet")),
-    ("gemm_no_tensor_cores", ("gemmsn", "gemv", "ffma", "magma", "gemm_f32f32", "gemmk1")),
-    ("copies", ("copy", "catarray", "cat_", "index", "gather", "scatter")),
-    ("layer_norm", ("layer_norm", "layernorm")),
-)
-"""Kernel kind -> lower-case name fragments (first match wins; "ffma" GEMMs run without tensor cores,
-so that kind is tried before the tensor-core one's fragments)."""
+NO_TENSOR_CORES = ("ffma", "gemmsn", "gemv", "magma")
+"""GEMM name fragments of kernels that run on the FP32 pipes (cuBLAS's GEMV-like batched kernels, 32x32 "ffma" tiles)."""
+TENSOR_CORES = ("tf32", "bf16", "f16", "tensorop", "s1688", "s16816", "wgmma", "nvjet", "cutlass")
+KINDS = (("copies", ("copy", "catarray", "cat_", "index", "gather", "scatter")),
+         ("layer_norm", ("layer_norm", "layernorm", "gammabeta")))
+"""Kernel kind -> lower-case name fragments, after the GEMMs (first match wins)."""
 
 
 def kind_of(name: str) -> str:
     lowered = name.lower()
-    if "gemm" in lowered and any(k in lowered for k in ("ffma", "gemmsn", "gemv", "magma", "f32f32")):
-        return "gemm_no_tensor_cores"
+    if "gemm" in lowered or "gemv" in lowered:
+        if any(f in lowered for f in NO_TENSOR_CORES):
+            return "gemm_no_tensor_cores"
+        if any(f in lowered for f in TENSOR_CORES):
+            return "gemm_tensor_cores"
+        return "gemm_no_tensor_cores"  # plain SGEMM
     for kind, fragments in KINDS:
         if any(f in lowered for f in fragments):
             return kind
