@@ -28,6 +28,28 @@ def test_main_saves_the_final_checkpoint_once(tmp_path, monkeypatch):
     assert runner.iteration == 2 and (tmp_path / "run" / "checkpoint.pt").exists()
 
 
+@pytest.mark.parametrize("start", ["--resume", "--init-from"])
+def test_a_resume_reads_its_checkpoint_once(tmp_path, monkeypatch, start):
+    """``--resume`` / ``--init-from``: the file is read (and checked) once, before the env is built, and
+    that state is what the runner restores: its counters come back."""
+    from train import checkpoint, runner as runner_module
+
+    (tmp_path / "tiny.yaml").write_text(TINY_TOY_YAML)
+    base = ["--env", "toy", "--device", "cpu", "--num-envs", "8", "--config", str(tmp_path / "tiny.yaml")]
+    first = cli.main(base + ["--max-iterations", "2", "--log-dir", str(tmp_path / "run")])
+    reads = []
+    real_read = checkpoint.read_checkpoint
+    counting = lambda path, device="cpu": reads.append(path) or real_read(path, device)  # noqa: E731
+    monkeypatch.setattr(cli, "read_checkpoint", counting)
+    monkeypatch.setattr(runner_module, "read_checkpoint", counting)
+    path = str(tmp_path / "run" / "checkpoint.pt")
+    again = cli.main(base + [start, path, "--max-iterations", "3", "--log-dir", str(tmp_path / "again")])
+    assert reads == [path]
+    assert again.agent.updates >= first.agent.updates
+    if start == "--resume":
+        assert again.iteration == 3 and again.env_steps > first.env_steps
+
+
 @pytest.mark.slow
 def test_the_sim_run_prints_warp_module_lines_only_with_verbose(tmp_path):
     """Both spellings on the CPU sim env (Warp loads its modules there; the toy loads no Warp)."""

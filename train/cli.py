@@ -287,14 +287,14 @@ def main(argv=None):
         with one_line_errors(PROG, (CheckpointError,)):
             runner = build_runner(configs, distributed)
             if args.resume:
-                report_resume(args.resume, saved, configs, runner.load(args.resume), distributed.is_main)
+                report_resume(args.resume, saved, configs, runner.load(args.resume, saved), distributed.is_main)
             elif args.init_from and distributed.is_main:
-                provenance = runner.init_from(args.init_from)
+                provenance = runner.init_from(args.init_from, saved)
                 print(f"fine-tuning from {args.init_from} ({saved['agent']['updates']:,} updates, written with "
                       f"{describe(provenance)}) into {runner.train.log_dir}"
-                      f"{'; safety constraints on' if configs['env'].safety.enabled else ''}", flush=True)
+                      f"{'; safety constraints on' if safety_on(configs['env']) else ''}", flush=True)
             elif args.init_from:
-                runner.init_from(args.init_from)
+                runner.init_from(args.init_from, saved)
         if distributed.is_main:
             print(learner_line(runner), flush=True)
         if runner.device.type == "cpu" and distributed.is_main:
@@ -312,6 +312,12 @@ def main(argv=None):
     finally:
         shutdown_distributed()
     return runner
+
+
+def safety_on(env_config) -> bool:
+    """Whether the env's safety constraints are on (the toy env has none)."""
+    safety = getattr(env_config, "safety", None)
+    return bool(safety is not None and safety.enabled)
 
 
 def learner_line(runner: Runner) -> str:

@@ -484,12 +484,12 @@ class Runner:
         os.replace(tmp, path)  # atomic: a crash mid-write never leaves a half checkpoint
         return path
 
-    def init_from(self, path: str) -> dict | None:
+    def init_from(self, path: str, state: dict | None = None) -> dict | None:
         """Fine-tuning: the learner of a trained checkpoint (networks, targets, optimisers, alpha, update
         count, so the policy acts from the first step) with fresh counters, replay and log. The saved
         curricula carry over when this run's curriculum settings are the saved ones. Returns the
-        checkpoint's provenance."""
-        state = self._load_learner(path)
+        checkpoint's provenance. ``state``: the checkpoint as already read and checked (None: read here)."""
+        state = self._load_learner(path, state)
         saved_curriculum = ((state.get("configs") or {}).get("env") or {}).get("curriculum")
         env_config = self.configs.get("env")
         if saved_curriculum is not None and env_config is not None and \
@@ -498,18 +498,20 @@ class Runner:
                 self.env.curriculum.copy_(state["curriculum"])
         return state.get("provenance")
 
-    def _load_learner(self, path: str) -> dict:
-        state = read_checkpoint(path, self.device)
-        check_resumable(path, state, self.configs)
+    def _load_learner(self, path: str, state: dict | None = None) -> dict:
+        if state is None:
+            state = read_checkpoint(path, self.device)
+            check_resumable(path, state, self.configs)
         self.agent.load_state_dict(state["agent"])
         self._skipped_seen = int(self.agent.guard.skipped)
         return state
 
-    def load(self, path: str) -> dict:
+    def load(self, path: str, state: dict | None = None) -> dict:
         """Restore a checkpoint; :class:`~train.checkpoint.CheckpointError` (one line) when the file is
         unreadable or its networks, env kind or symmetry mode differ from this runner's configs.
-        Returns the checkpoint's provenance (package versions, commit)."""
-        state = self._load_learner(path)
+        Returns the checkpoint's provenance (package versions, commit). ``state``: the checkpoint as
+        already read (:func:`~train.checkpoint.read_checkpoint`) and checked (``check_resumable``)."""
+        state = self._load_learner(path, state)
         c = state["counters"]
         self.iteration, self.env_steps, self.train_seconds = c["iteration"], c["env_steps"], c["train_seconds"]
         self.evaluation.best = state.get("best")
