@@ -16,7 +16,7 @@ from collections import defaultdict
 
 import torch
 
-from benchmarks.sac_speed import filled_runner
+from benchmarks.sac_speed import filled_runner, runner_arguments
 
 NO_TENSOR_CORES = ("ffma", "gemmsn", "gemv", "magma")
 """GEMM name fragments of kernels that run on the FP32 pipes (cuBLAS's GEMV-like batched kernels, 32x32 "ffma" tiles)."""
@@ -70,14 +70,7 @@ def profile(flags: list[str], active: int, args) -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--device", default="cuda")
-    p.add_argument("--num-envs", type=int, default=4096)
-    p.add_argument("--batch-size", type=int, default=4096)
-    p.add_argument("--symmetry", default="both")
-    p.add_argument("--relabel", default="object")
-    p.add_argument("--active", type=int, nargs="+", default=[1, 2, 8])
-    p.add_argument("--mix", type=float, default=0.0)
-    p.add_argument("--fill-steps", type=int, default=50)
+    runner_arguments(p, [1, 2, 8])
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--updates", type=int, default=5)
     p.add_argument("--flags", nargs=argparse.REMAINDER, default=[], help="train.sac flags (the rest of the line)")

@@ -148,18 +148,23 @@ def time_variant(name: str, active: int, args) -> dict:
     return row
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def runner_arguments(p: argparse.ArgumentParser, active: list[int]):
+    """The options of :func:`filled_runner` (this benchmark's and ``learner_profile``'s)."""
     p.add_argument("--device", default="cuda")
     p.add_argument("--num-envs", type=int, default=4096)
     p.add_argument("--batch-size", type=int, default=4096)
     p.add_argument("--symmetry", default="both")
     p.add_argument("--relabel", default="object")
-    p.add_argument("--active", type=int, nargs="+", default=[8], help="active blocks of the 8 slots, one run each")
-    p.add_argument("--all-slots", action="store_true", help="run all 8 slots (no trimming to the active ones)")
+    p.add_argument("--active", type=int, nargs="+", default=active, help="active blocks of the 8 slots, one run each")
     p.add_argument("--fill-steps", type=int, default=50)
     p.add_argument("--mix", type=float, default=0.0,
                    help="share of the fill steps stepped with one block more (0.1: a 90 %% / 10 %% replay)")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    runner_arguments(p, [8])
+    p.add_argument("--all-slots", action="store_true", help="run all 8 slots (no trimming to the active ones)")
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--updates", type=int, default=200)
     p.add_argument("--variants", nargs="+", default=["eager", "bf16", "fused", "compile", "cuda_graph",
