@@ -8,6 +8,8 @@ from kernels.curriculum import (
     CURRICULUM_GAP, CURRICULUM_NAMES, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, CurriculumRules, advance_curriculum,
 )
 
+from kernels.structs import struct_from
+
 from .config import GAP_RULES, OBJECTS_RULES, CurriculumConfig
 
 
@@ -21,25 +23,13 @@ def initial_curriculum(config: CurriculumConfig, device=None) -> wp.array:
 
 
 def curriculum_rules(config: CurriculumConfig) -> CurriculumRules:
-    """The advance rules of ``config`` as the kernel's struct."""
-    r = CurriculumRules()
-    r.gap_step, r.gap_final, r.gap_threshold = config.gap_step, config.gap_final, config.gap_threshold
-    r.opposite_step, r.opposite_final = config.opposite_step, config.opposite_final
-    r.opposite_threshold = config.opposite_threshold
-    r.objects_first_step, r.objects_first_threshold = config.objects_first_step, config.objects_first_threshold
-    r.objects_step, r.objects_final = config.objects_step, config.objects_final
-    r.objects_max_handovers = -1 if config.objects_max_handovers is None else config.objects_max_handovers
-    r.objects_rule = OBJECTS_RULES.index(config.objects_rule)
-    r.objects_bin_episodes = float(config.objects_bin_episodes)
-    r.objects_threshold = config.objects_threshold
-    r.gap_rule = GAP_RULES.index(config.gap_rule)
-    r.objects_next_min_episodes = float(config.objects_next_min_episodes)
-    r.objects_next_threshold = config.objects_next_threshold
-    r.min_episodes = float(config.min_episodes)
-    r.cohort_steps = float(config.cohort_steps)
-    r.cohort_episodes = float(config.cohort_episodes)
-    r.cohort_max_steps = float(config.cohort_max_steps)
-    return r
+    """The advance rules of ``config`` as the kernel's struct: its same-named fields, the rule names as
+    their codes and the episode counts as floats (the statistics' type)."""
+    counts = ("objects_bin_episodes", "objects_next_min_episodes", "min_episodes", "cohort_steps", "cohort_episodes",
+              "cohort_max_steps")
+    return struct_from(CurriculumRules, config, **{name: float(getattr(config, name)) for name in counts},
+                       objects_max_handovers=-1 if config.objects_max_handovers is None else config.objects_max_handovers,
+                       objects_rule=OBJECTS_RULES.index(config.objects_rule), gap_rule=GAP_RULES.index(config.gap_rule))
 
 
 def curriculum_dict(values) -> dict[str, float]:

@@ -58,14 +58,13 @@ import torch
 import warp as wp
 
 import newton
-from kernels.actions import action_inputs, apply_actions, set_target_rotation
+from kernels.actions import action_inputs, action_rule, apply_actions, set_target_rotation
 from kernels.ik import tcp_ik_targets, tcp_poses
 from kernels.loss import accumulate_task_loss
 from scenes.config import PandaConfig, SceneConfig
 from scenes.panda import FINGER_TRAVEL
 from scenes.scene import Scene, build_scene
 
-from .actions import action_rule
 from .arm_ik import TcpKinematics, down_rotation_in_base
 from .config import ActionConfig, IKConfig
 from .sim import table_layout

@@ -15,26 +15,24 @@ import contextlib
 import torch
 import warp as wp
 
-from kernels.actions import (action_inputs, apply_actions, set_target_rotation, smooth_tcp_targets,
+from kernels.actions import (action_inputs, action_rule, apply_actions, set_target_rotation, smooth_tcp_targets,
                              start_substep_targets)
 from kernels.curriculum import (PACING_COUNTS, PACING_OPEN, PACING_STEPS, accumulate_episode_stats, admit_episodes,
                                 count_cohort_episodes, opened_pacing)
 from kernels.observations import compute_observations, observation_layout, update_tcp_motion
 from kernels.reset import clear_solver_warmstart, episode_start, sample_episodes
-from kernels.safety import penalise_finger_forces
+from kernels.safety import force_rule, penalise_finger_forces
 from kernels.task import begin_episodes, block_goals, evaluate_task, task_rule
 from scenes import spaces
 from scenes.panda import PAD_HALF_HEIGHT
 from scenes.scene import build_scene
 
-from .actions import action_rule
 from .arm_ik import ArmIK, down_rotation_in_base
 from .buffers import EpisodeState, ObservationBuffers, StepOutputs
 from .config import EnvConfig
 from .contract import Observation
 from .curriculum import advance_curricula, curriculum_dict, curriculum_rules, initial_curriculum
 from .episodes import episode_sampling
-from .safety import force_rule
 from .sim import Simulation, resolve_device
 
 __all__ = ["BimanualEnv", "Observation", "make_env"]
@@ -230,11 +228,7 @@ class BimanualEnv:
         sim, idx, ep, t, top = self.sim, self.sim.scene.indices, self.episode, self.config.task, self.config.scene.table_top
         self._action_inputs = action_inputs(rule=self._action_rule, layout=sim.layout, table_gap=sim.table_gap,
                                             tcp_vel=ep.tcp_vel, arm_q_start=idx.arm_q_start)
-        self._task_rule = task_rule(
-            success_distance=t.success_distance, steps_per_object=t.steps_per_object,
-            steps_after_success=t.steps_after_success, idle_steps=t.idle_steps, idle_motion=t.idle_motion,
-            early_end_start=t.early_end_start, fall_z=top - t.fall_height,
-            table_hit_z=top + PAD_HALF_HEIGHT + t.table_contact_height, time_limit_per_slot=t.time_limit_per_slot)
+        self._task_rule = task_rule(t, fall_z=top - t.fall_height, table_hit_z=top + PAD_HALF_HEIGHT + t.table_contact_height)
         self._blocks = block_goals(object_active=sim.object_active, goals=ep.goals, num_objects=ep.num_objects)
         self._counters = ep.counters()
         self._report = self.outputs.report()

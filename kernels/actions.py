@@ -5,7 +5,9 @@ from __future__ import annotations
 import warp as wp
 
 from kernels.layout import TableLayout, arm_sign, region_centre_x
+from kernels.structs import struct_from
 from scenes.layout import FINGER_Q
+from scenes.panda import FINGER_TRAVEL
 from scenes.spaces import ACT_DELTA, ACT_FINGER, ARM_ACTION_DIM
 
 ACTION_DELTA = wp.constant(ACT_DELTA.start)
@@ -14,6 +16,8 @@ ACTION_STRIDE = wp.constant(ARM_ACTION_DIM)
 FINGER_0 = wp.constant(FINGER_Q)
 FINGER_INCREMENTAL = wp.constant(0)
 FINGER_ABSOLUTE = wp.constant(1)
+FINGER_CODES = {"incremental": FINGER_INCREMENTAL, "absolute": FINGER_ABSOLUTE}
+"""``ActionConfig.finger_mode`` -> its code (the names are ``bimanual_newton.config.FINGER_MODES``)."""
 """``finger_mode`` codes (``bimanual_newton.config.FINGER_MODES`` order)."""
 
 
@@ -59,7 +63,7 @@ def clip_axis(target: float, a: float, b: float, tcp: float, v: float, brake_dec
 
 @wp.struct
 class ActionRule:
-    """How actions become targets; built once from ``ActionConfig`` (``bimanual_newton.actions``)."""
+    """How actions become targets; built once from ``ActionConfig`` (:func:`action_rule`)."""
 
     max_step: float  # TCP displacement of a full action [m]
     filter_weight: float  # weight of the new TCP target in the cross-step low-pass filter (1: none)
@@ -70,6 +74,17 @@ class ActionRule:
     finger_step: float  # incremental: target change per step at a full action [m]
     finger_lead: float  # incremental: the target is first held this close to the measured finger [m]
     brake_decel: float  # > 0: a TCP moving towards a workspace bound aims its stopping distance short of it [m/s^2]
+
+
+def action_rule(config, control_dt: float, arm_drive: str = "step") -> ActionRule:
+    """``config``'s (an ``ActionConfig``) rule for one control step of ``control_dt`` seconds under
+    ``arm_drive`` (``PandaConfig``): its finger step and lead as they are, the rest derived."""
+    return struct_from(
+        ActionRule, config, max_step=config.max_tcp_speed * control_dt, filter_weight=config.target_filter,
+        workspace_lo=wp.vec3(config.workspace_x[0], config.workspace_y[0], config.workspace_z[0]),
+        workspace_hi=wp.vec3(config.workspace_x[1], config.workspace_y[1], config.workspace_z[1]),
+        finger_travel=FINGER_TRAVEL, finger_mode=int(FINGER_CODES[config.finger_mode]),
+        brake_decel=config.ramp_brake_decel if arm_drive == "ramp" else 0.0)
 
 
 @wp.struct

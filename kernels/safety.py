@@ -6,6 +6,8 @@ import warp as wp
 
 from scenes.layout import NUM_ARMS
 
+from .structs import struct_from
+
 FINGERS_PER_ARM = 2
 
 
@@ -50,3 +52,8 @@ def penalise_finger_forces(*, finger_force: wp.array, rule: ForceRule, pressing_
     """Charge every world for fingers pressing harder than ``rule.force_limit`` (subtracted from ``reward``)."""
     wp.launch(penalise_finger_forces_kernel, dim=reward.shape[0], device=reward.device, inputs=[finger_force, rule],
               outputs=[pressing_force, safety_cost, reward])
+
+
+def force_rule(config) -> ForceRule:
+    """``config``'s (a ``SafetyConfig``) force limit, penalty per newton and cap as one :class:`ForceRule`."""
+    return struct_from(ForceRule, config, force_limit=config.finger_force_limit, penalty_per_newton=config.force_penalty)

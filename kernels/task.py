@@ -6,6 +6,8 @@ import warp as wp
 
 from scenes.layout import NUM_ARMS
 
+from .structs import struct_from
+
 
 END_NONE = wp.constant(0)
 END_SUCCESS = wp.constant(1)
@@ -193,17 +195,12 @@ def begin_episodes(*, reset_mask: wp.array, joint_q: wp.array, object_q_start: w
               inputs=[reset_mask, joint_q, object_q_start], outputs=[counters])
 
 
-def task_rule(*, success_distance: float, steps_per_object: int, steps_after_success: int, idle_steps: int,
-              idle_motion: float, early_end_start: int, fall_z: float, table_hit_z: float,
-              time_limit_per_slot: bool = False) -> TaskRule:
-    """The end rules as one :class:`TaskRule`."""
-    rule = TaskRule()
-    rule.success_distance, rule.steps_per_object, rule.steps_after_success = success_distance, steps_per_object, steps_after_success
-    rule.time_limit_per_slot = 1 if time_limit_per_slot else 0
-    rule.idle_steps, rule.idle_motion, rule.early_end_start = idle_steps, idle_motion, early_end_start
-    rule.fall_z, rule.table_hit_z = fall_z, table_hit_z
-    return rule
-
+def task_rule(config, *, fall_z: float, table_hit_z: float, **values) -> TaskRule:
+    """The end rules as one :class:`TaskRule`: ``config``'s (a ``TaskConfig``) same-named fields,
+    the heights ``fall_z`` and ``table_hit_z`` [m] derived from the scene, and ``values`` in place of
+    any other field."""
+    values.setdefault("time_limit_per_slot", 1 if config.time_limit_per_slot else 0)
+    return struct_from(TaskRule, config, fall_z=fall_z, table_hit_z=table_hit_z, **values)
 
 
 def block_goals(*, object_active: wp.array, goals: wp.array, num_objects: wp.array) -> BlockGoals:

@@ -24,7 +24,7 @@ import torch
 import warp as wp
 
 from bimanual_newton import mirror
-from bimanual_newton.actions import action_rule
+from kernels.actions import action_rule
 from bimanual_newton.arm_ik import down_rotation_in_base
 from bimanual_newton.config import ActionConfig
 from bimanual_newton.sim import table_layout

@@ -15,7 +15,7 @@ import warp as wp
 
 from dataclasses import replace
 
-from bimanual_newton.actions import action_rule
+from kernels.actions import action_rule
 from bimanual_newton.config import ActionConfig, EnvConfig
 from bimanual_newton.sim import table_layout
 from kernels.actions import action_inputs, apply_actions, workspace_point

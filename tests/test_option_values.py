@@ -26,7 +26,7 @@ import torch
 import warp as wp
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig
-from bimanual_newton.actions import action_rule
+from kernels.actions import action_rule
 from kernels.actions import action_inputs, apply_actions
 from bimanual_newton.sim import table_layout
 from scenes.layout import END_REASONS

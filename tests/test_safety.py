@@ -17,7 +17,7 @@ import warp as wp
 
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig, make_env
 from bimanual_newton.config import SafetyConfig
-from bimanual_newton.safety import force_rule
+from kernels.safety import force_rule
 from kernels.safety import penalise_finger_forces
 from scenes.spaces import ACTION_DIM
 

@@ -23,10 +23,7 @@ N, K, BLOCKS = 2, 8, 2
 
 
 def make_rule(task: TaskConfig):
-    return task_rule(success_distance=task.success_distance, steps_per_object=task.steps_per_object,
-                     steps_after_success=task.steps_after_success, idle_steps=10 ** 6, idle_motion=task.idle_motion,
-                     early_end_start=10 ** 6, fall_z=-1.0, table_hit_z=-1.0,
-                     time_limit_per_slot=task.time_limit_per_slot)
+    return task_rule(task, fall_z=-1.0, table_hit_z=-1.0, idle_steps=10 ** 6, early_end_start=10 ** 6)
 
 
 def run(task: TaskConfig, steps: int) -> list[tuple[int, int]]:
