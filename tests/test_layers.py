@@ -383,3 +383,44 @@ def test_every_public_name_resolves_to_its_module():
     for name in bimanual_newton.__all__:
         module = importlib.import_module(f"bimanual_newton.{bimanual_newton._EXPORTS[name]}")
         assert getattr(bimanual_newton, name) is getattr(module, name), name
+
+
+def imported_modules(path: Path, module: str, known: set[str]) -> set[str]:
+    """The project modules ``path`` imports at any depth of its code (relative imports resolved)."""
+    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[: len(parts) - node.level + 1] + ([base] if base else []))
+            names.add(base)
+            names.update(f"{base}.{alias.name}" for alias in node.names)
+    return {name for name in names if name in known and name != module}
+
+
+def test_no_import_cycle_among_the_modules():
+    """No module reaches itself through imports (lazy ones inside functions included): ``python -m
+    train.sac`` runs ``train/sac/__main__.py``, so the SAC code never imports the command line."""
+    paths = dict(modules())
+    graph = {m: imported_modules(p, m, set(paths)) for m, p in paths.items()}
+    assert "train.cli" in graph["train.sac.__main__"] and "train.cli" not in graph["train.sac"]
+    cycles = []
+
+    def visit(node, stack, done):
+        if node in stack:
+            cycles.append(" -> ".join(stack[stack.index(node):] + [node]))
+            return
+        if node in done:
+            return
+        for nxt in sorted(graph[node]):
+            visit(nxt, stack + [node], done)
+        done.add(node)
+
+    done: set[str] = set()
+    for m in sorted(graph):
+        visit(m, [], done)
+    assert cycles == []

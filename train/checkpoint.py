@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import io
+import json
 import os
 import pickle
 import re
@@ -33,6 +35,10 @@ NOT_CARRIED = {"train": ("device",)}
 """Saved fields that do not become a resumed run's defaults (the machine may differ)."""
 
 
+MANIFEST = "portable.json"
+"""The manifest of a portable checkpoint (:mod:`train.portable` writes it beside its parts)."""
+
+
 class CheckpointError(ValueError):
     """A checkpoint that cannot be read or resumed, with the reason in one line."""
 
@@ -42,8 +48,6 @@ def load_checkpoint_file(path: str, device="cpu") -> dict:
     :mod:`train.portable`), read with ``torch.load(weights_only=True)``: tensors and plain
     data only, so a shared checkpoint cannot run code on load. :class:`CheckpointError` (one line)
     for a missing file, one that is no checkpoint, and one whose pickle asks for anything else."""
-    from .portable import manifest_path, read_portable  # a portable checkpoint: its parts joined
-
     manifest = manifest_path(path)
     if manifest is None and not os.path.isfile(path):
         raise CheckpointError(f"checkpoint {path}: no such file")
@@ -71,6 +75,41 @@ ZIP_MAGIC = b"PK\x03\x04"
 """How a ``torch.save`` file starts (a zip archive)."""
 LEGACY_MAGIC = pickle.dumps(torch.serialization.MAGIC_NUMBER, protocol=2)
 """How a legacy (pre-zip) ``torch.save`` file starts: its magic number, pickled."""
+
+
+def manifest_path(path: str) -> str | None:
+    """The manifest ``path`` names (the file itself or a folder holding one); None when it names neither."""
+    if os.path.isdir(path) and os.path.isfile(os.path.join(path, MANIFEST)):
+        return os.path.join(path, MANIFEST)
+    if os.path.basename(path) == MANIFEST:
+        return path
+    return None
+
+
+def read_portable(path: str) -> bytes:
+    """The checkpoint's bytes joined from the parts of the manifest at ``path``, every hash checked;
+    :class:`CheckpointError` (one line) naming a missing, short or altered part."""
+    try:
+        with open(path) as f:
+            manifest = json.load(f)
+        parts = manifest["parts"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"portable checkpoint {path}: not a readable manifest ({type(e).__name__}: {e})") from None
+    folder, chunks = os.path.dirname(path), []
+    for part in parts:
+        part_path = os.path.join(folder, part["name"])
+        if not os.path.isfile(part_path):
+            raise CheckpointError(f"portable checkpoint {path}: part {part['name']} is missing")
+        with open(part_path, "rb") as f:
+            chunk = f.read()
+        if len(chunk) != part["bytes"] or hashlib.sha256(chunk).hexdigest() != part["sha256"]:
+            raise CheckpointError(f"portable checkpoint {path}: part {part['name']} is {len(chunk)} bytes, not the "
+                                  f"{part['bytes']} written, or its contents changed")
+        chunks.append(chunk)
+    data = b"".join(chunks)
+    if hashlib.sha256(data).hexdigest() != manifest.get("sha256"):
+        raise CheckpointError(f"portable checkpoint {path}: the joined parts do not match the manifest's hash")
+    return data
 
 
 def check_torch_format(path: str, source) -> None:

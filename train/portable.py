@@ -21,10 +21,9 @@ import sys
 
 import torch
 
-from .checkpoint import CheckpointError, read_checkpoint
+from .checkpoint import MANIFEST, CheckpointError, read_checkpoint
 from .sac import OPTIMIZER_NAMES
 
-MANIFEST = "portable.json"
 PART_BYTES = 15 * 2**20
 """Bytes per part at most (under the 16 MiB a machine returns per file)."""
 
@@ -62,41 +61,6 @@ def write_portable(checkpoint: str, out_dir: str, optimiser: bool = False, part_
     path = os.path.join(out_dir, MANIFEST)
     _write_atomic(path, json.dumps(manifest, indent=1).encode())
     return path
-
-
-def manifest_path(path: str) -> str | None:
-    """The manifest ``path`` names (the file itself or a folder holding one); None when it names neither."""
-    if os.path.isdir(path) and os.path.isfile(os.path.join(path, MANIFEST)):
-        return os.path.join(path, MANIFEST)
-    if os.path.basename(path) == MANIFEST:
-        return path
-    return None
-
-
-def read_portable(path: str) -> bytes:
-    """The checkpoint's bytes joined from the parts of the manifest at ``path``, every hash checked;
-    :class:`CheckpointError` (one line) naming a missing, short or altered part."""
-    try:
-        with open(path) as f:
-            manifest = json.load(f)
-        parts = manifest["parts"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise CheckpointError(f"portable checkpoint {path}: not a readable manifest ({type(e).__name__}: {e})") from None
-    folder, chunks = os.path.dirname(path), []
-    for part in parts:
-        part_path = os.path.join(folder, part["name"])
-        if not os.path.isfile(part_path):
-            raise CheckpointError(f"portable checkpoint {path}: part {part['name']} is missing")
-        with open(part_path, "rb") as f:
-            chunk = f.read()
-        if len(chunk) != part["bytes"] or hashlib.sha256(chunk).hexdigest() != part["sha256"]:
-            raise CheckpointError(f"portable checkpoint {path}: part {part['name']} is {len(chunk)} bytes, not the "
-                                  f"{part['bytes']} written, or its contents changed")
-        chunks.append(chunk)
-    data = b"".join(chunks)
-    if hashlib.sha256(data).hexdigest() != manifest.get("sha256"):
-        raise CheckpointError(f"portable checkpoint {path}: the joined parts do not match the manifest's hash")
-    return data
 
 
 def _write_atomic(path: str, data: bytes):

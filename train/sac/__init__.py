@@ -39,12 +39,12 @@ import torch.nn.functional as F
 from bimanual_newton.config import TaskConfig
 from scenes.config import SceneConfig
 
-from .distributed import Distributed
-from .graphed import GraphedUpdate
-from .networks import NetworkConfig
-from .relabel import RelabelConfig, n_step, relabel
-from .replay import Batch, ReplayBuffer, trim_slots
-from .symmetry import Critic, Policy, build_networks
+from ..distributed import Distributed
+from ..graphed import GraphedUpdate
+from ..networks import NetworkConfig
+from ..relabel import RelabelConfig, n_step, relabel
+from ..replay import Batch, ReplayBuffer, trim_slots
+from ..symmetry import Critic, Policy, build_networks
 
 REFERENCE_TARGET_ENTROPY = math.log(8.0)
 """The authors' reference code: target entropy +ln 8, with log α clamped to ``REFERENCE_LOG_ALPHA_CLAMP``."""
@@ -565,9 +565,3 @@ class SAC:
         self.guard.skipped.fill_(int(state.get("nonfinite_skipped", 0)))
         if self._graphed is not None:
             self._graphed = GraphedUpdate(self)  # Adam's state tensors are new: capture again
-
-
-if __name__ == "__main__":  # ``python -m train.sac``: the command line (flags, YAML, presets) is train.cli's
-    from train.cli import main
-
-    main()
