@@ -15,14 +15,14 @@ import contextlib
 import torch
 import warp as wp
 
-from kernels.actions import (action_inputs, action_rule, apply_actions, set_target_rotation, smooth_tcp_targets,
-                             start_substep_targets)
-from kernels.curriculum import (PACING_COUNTS, PACING_OPEN, PACING_STEPS, accumulate_episode_stats, admit_episodes,
+from kernels.actions import action_inputs, action_rule, apply_actions, smooth_tcp_targets, start_substep_targets
+from kernels.curriculum import (PACING_COUNTS, PACING_OPEN, PACING_STEPS, accumulate_episode_stats,
                                 count_cohort_episodes, opened_pacing)
-from kernels.observations import compute_observations, observation_layout, update_tcp_motion
-from kernels.reset import clear_solver_warmstart, episode_start, sample_episodes
+from kernels.observations import (ObserveStage, compute_observations, observation_layout, observe_worlds,
+                                  update_tcp_motion)
+from kernels.reset import ResetStage, episode_start, restart_worlds
 from kernels.safety import force_rule, penalise_finger_forces
-from kernels.task import begin_episodes, block_goals, evaluate_task, task_rule
+from kernels.task import block_goals, evaluate_task, task_rule
 from scenes import spaces
 from scenes.panda import PAD_HALF_HEIGHT
 from scenes.scene import build_scene
@@ -236,9 +236,20 @@ class BimanualEnv:
             episode_index=ep.episode_index, table_gap=sim.table_gap, base_offset=sim.base_offset,
             num_objects=ep.num_objects, object_active=sim.object_active, goals=ep.goals, num_handovers=ep.num_handovers,
             object_table=ep.object_table, goal_table=ep.goal_table)
+        self._reset_stage = ResetStage(
+            curriculum=self.curriculum_buf, sampling=self._sampling, index=sim.world_indices, episode=self._episode_start,
+            joint_target_q=sim.control.joint_target_q, layout=sim.layout, joint_X_p=sim.model.joint_X_p,
+            arm_root_joint=idx.arm_root_joint, rot_in_base=down_rotation_in_base(), tcp_target_rot=ep.tcp_target_rot,
+            object_q_start=idx.object_q_start, counters=self._counters, blocks=self._blocks,
+            success_distance=t.success_distance, in_cohort=self.in_cohort, pacing=self.curriculum_pacing_buf)
         self._observation_layout = observation_layout(
             arm_q_start=idx.arm_q_start, object_q_start=idx.object_q_start, object_active=sim.object_active,
             table_top=top, hide_partner_arm=t.hide_partner_arm)
+        self._observe_stage = ObserveStage(
+            arm_q_start=idx.arm_q_start, arm_root_joint=idx.arm_root_joint, joint_X_p=sim.model.joint_X_p, dh=self.ik.dh,
+            tcp_in_link7=self.ik.tcp_in_link7, tcp_pose=self.ik.tcp_pose, inv_control_dt=1.0 / sim.config.control_dt,
+            tcp_prev=ep.tcp_prev, tcp_vel=ep.tcp_vel, tcp_target=ep.tcp_target, goals=ep.goals,
+            layout=self._observation_layout)
 
     def _substep_ik(self):
         """Before each substep (``ActionConfig.substep_ik``): the target a share closer to the command, then its IK."""
@@ -282,22 +293,10 @@ class BimanualEnv:
 
     def _reset_worlds(self, mask: wp.array):
         """Restart the masked worlds: new episode, layout, TCP targets, counters, observations."""
-        sim, idx, ep = self.sim, self.sim.scene.indices, self.episode
-        sample_episodes(reset_mask=mask, curriculum=self.curriculum_buf, sampling=self._sampling,
-                        index=sim.world_indices, episode=self._episode_start, joint_q=sim.state_0.joint_q,
-                        joint_qd=sim.state_0.joint_qd, joint_target_q=sim.control.joint_target_q)
-        sim.apply_layout(mask)
-        set_target_rotation(joint_X_p=sim.model.joint_X_p, arm_root_joint=idx.arm_root_joint,
-                            rot_in_base=down_rotation_in_base(), tcp_target_rot=ep.tcp_target_rot)
-        clear_solver_warmstart(reset_mask=mask, qacc_warmstart=sim.solver.mjw_data.qacc_warmstart)
-        begin_episodes(reset_mask=mask, joint_q=sim.state_0.joint_q, object_q_start=idx.object_q_start,
-                       counters=self._counters)
-        admit_episodes(reset_mask=mask, joint_q=sim.state_0.joint_q, object_q_start=idx.object_q_start,
-                       blocks=self._blocks, success_distance=self.config.task.success_distance,
-                       curriculum=self.curriculum_buf, in_cohort=self.in_cohort, pacing=self.curriculum_pacing_buf)
-        self.ik.forward()
-        self._update_tcp_motion(mask, update_unmasked=False)
-        self._compute_observations(self.obs_buf)
+        state = self.sim.state_0
+        restart_worlds(reset_mask=mask, joint_q=state.joint_q, joint_qd=state.joint_qd,
+                       qacc_warmstart=self.sim.solver.mjw_data.qacc_warmstart, stage=self._reset_stage)
+        observe_worlds(joint_q=state.joint_q, reset_mask=mask, stage=self._observe_stage, out=self.obs_buf.arrays)
 
 
 class _EnvStream:

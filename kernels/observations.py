@@ -6,8 +6,11 @@ DH forward kinematics of the TCP), so observations are current right after a res
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import warp as wp
 
+from kernels.ik import tcp_poses
 from scenes import spaces
 from scenes.layout import FINGER_Q, NUM_ARMS
 
@@ -199,3 +202,34 @@ def observations(*, robot: wp.array, objects: wp.array, desired: wp.array, achie
     out.robot, out.objects, out.desired, out.achieved = robot, objects, desired, achieved
     out.mask, out.tokens, out.policy = mask, tokens, policy
     return out
+
+
+@dataclass(frozen=True)
+class ObserveStage:
+    """What :func:`observe_worlds` reads and writes besides the joint angles: the env's arrays and
+    structs, built once (none is ever reassigned)."""
+
+    arm_q_start: wp.array  # (N, 2)
+    arm_root_joint: wp.array  # (N, 2)
+    joint_X_p: wp.array  # the model's joint frames (the arm bases' poses)
+    dh: wp.array  # the Panda's DH table
+    tcp_in_link7: wp.transform
+    tcp_pose: wp.array  # (N, 2) out
+    inv_control_dt: float
+    tcp_prev: wp.array  # (N, 2)
+    tcp_vel: wp.array  # (N, 2)
+    tcp_target: wp.array  # (N, 2)
+    goals: wp.array  # (N, K)
+    layout: ObservationLayout
+
+
+def observe_worlds(*, joint_q: wp.array, reset_mask: wp.array, stage: ObserveStage, out: Observations):
+    """After a reset of the worlds in ``reset_mask``: TCP poses (forward kinematics), their motion
+    history restarted there, and every world's observations into ``out``."""
+    s = stage
+    tcp_poses(joint_q=joint_q, arm_q_start=s.arm_q_start, arm_root_joint=s.arm_root_joint, joint_X_p=s.joint_X_p,
+              dh=s.dh, tcp_in_link7=s.tcp_in_link7, tcp_pose=s.tcp_pose)
+    update_tcp_motion(tcp_pose=s.tcp_pose, reset_mask=reset_mask, update_unmasked=False, inv_control_dt=s.inv_control_dt,
+                      tcp_prev=s.tcp_prev, tcp_vel=s.tcp_vel, tcp_target=s.tcp_target)
+    compute_observations(tcp_pose=s.tcp_pose, tcp_vel=s.tcp_vel, joint_q=joint_q, goals=s.goals, layout=s.layout,
+                         out=out)

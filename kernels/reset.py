@@ -22,12 +22,17 @@ from __future__ import annotations
 
 import warp as wp
 
-from kernels.curriculum import COUNT_EPS, CURRICULUM_GAP, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE
+from dataclasses import dataclass
+
+from kernels.actions import set_target_rotation
+from kernels.curriculum import COUNT_EPS, CURRICULUM_GAP, CURRICULUM_OBJECTS, CURRICULUM_OPPOSITE, admit_episodes
 from kernels.ik import panda_tcp, vec7
-from kernels.layout import TableLayout, WorldIndices, arm_base_transform, cut_region_centre_x, region_cut
+from kernels.layout import (TableLayout, WorldIndices, apply_world_layout, arm_base_transform, cut_region_centre_x,
+                            region_cut)
 from kernels.placement import (MAX_OBJECTS, aabb_half_extent, boxes_overlap, child_stream, draw_goal_split,
                                draw_start_flips, fvec16, fvec17, ivec16, place_spaced, random_order, spaced_probability,
                                symmetric)
+from kernels.task import BlockGoals, EpisodeCounters, begin_episodes
 from scenes.layout import ARM_COORDS, ARM_JOINTS, FINGER_JOINTS, FINGER_Q, NUM_ARMS
 
 FALLBACK_GOAL = wp.constant(0)
@@ -520,3 +525,47 @@ def clear_solver_warmstart(*, reset_mask: wp.array, qacc_warmstart: wp.array):
     """Zero the warm start (float32, (N, nv), nv = dofs per world; MuJoCo Warp's ``qacc_warmstart``) of reset worlds."""
     wp.launch(clear_solver_warmstart_kernel, dim=qacc_warmstart.shape, device=qacc_warmstart.device,
               inputs=[reset_mask], outputs=[qacc_warmstart])
+
+
+@dataclass(frozen=True)
+class ResetStage:
+    """What a reset of masked worlds reads and writes besides the physics state: the env's arrays and
+    structs, built once (none is ever reassigned)."""
+
+    curriculum: wp.array  # (3,) curriculum values
+    sampling: EpisodeSampling
+    index: WorldIndices
+    episode: EpisodeStart
+    joint_target_q: wp.array
+    layout: TableLayout
+    joint_X_p: wp.array  # the model's joint frames: tables and arm bases posed here
+    arm_root_joint: wp.array  # (N, 2) each arm's root joint
+    rot_in_base: wp.quat  # the TCP target's orientation in each arm's base (pointing down)
+    tcp_target_rot: wp.array  # (N, 2)
+    object_q_start: wp.array  # (N, K)
+    counters: EpisodeCounters
+    blocks: BlockGoals
+    success_distance: float
+    in_cohort: wp.array  # (N,) the curricula's cohort flags
+    pacing: wp.array  # the curricula's pacing slots
+
+
+def restart_worlds(*, reset_mask: wp.array, joint_q: wp.array, joint_qd: wp.array, qacc_warmstart: wp.array,
+                   stage: ResetStage):
+    """The reset of the worlds in ``reset_mask``, one stage: new episodes and their start state
+    (:func:`sample_episodes`), tables and bases posed, TCP target orientations, the solver's warm start
+    cleared, the episode counters restarted and the new episodes admitted to the curricula's cohort.
+    The physics state (``joint_q``, ``joint_qd``, the solver's ``qacc_warmstart``) is passed per call;
+    the TCP poses and observations follow (``kernels.observations.observe_worlds``)."""
+    s = stage
+    sample_episodes(reset_mask=reset_mask, curriculum=s.curriculum, sampling=s.sampling, index=s.index,
+                    episode=s.episode, joint_q=joint_q, joint_qd=joint_qd, joint_target_q=s.joint_target_q)
+    apply_world_layout(world_mask=reset_mask, table_gap=s.episode.table_gap, base_offset=s.episode.base_offset,
+                       index=s.index, layout=s.layout, joint_X_p=s.joint_X_p)
+    set_target_rotation(joint_X_p=s.joint_X_p, arm_root_joint=s.arm_root_joint, rot_in_base=s.rot_in_base,
+                        tcp_target_rot=s.tcp_target_rot)
+    clear_solver_warmstart(reset_mask=reset_mask, qacc_warmstart=qacc_warmstart)
+    begin_episodes(reset_mask=reset_mask, joint_q=joint_q, object_q_start=s.object_q_start, counters=s.counters)
+    admit_episodes(reset_mask=reset_mask, joint_q=joint_q, object_q_start=s.object_q_start, blocks=s.blocks,
+                   success_distance=s.success_distance, curriculum=s.curriculum, in_cohort=s.in_cohort,
+                   pacing=s.pacing)
