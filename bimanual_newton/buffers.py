@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 import warp as wp
 
 from kernels.observations import Observations, observations
+from kernels.structs import struct_from
 from kernels.task import EpisodeCounters, StepReport
 from scenes import spaces
 from scenes.layout import NUM_ARMS
@@ -73,7 +74,7 @@ class EpisodeState:
 
     def counters(self) -> EpisodeCounters:
         """The episode counters as the task kernels' one argument (``kernels.task.EpisodeCounters``)."""
-        return _struct_of(EpisodeCounters, self)
+        return struct_from(EpisodeCounters, self)
 
     @classmethod
     def allocate(cls, n: int, k: int, device) -> EpisodeState:
@@ -108,18 +109,10 @@ class StepOutputs:
 
     def report(self) -> StepReport:
         """The task kernel's outputs as its one argument (``kernels.task.StepReport``)."""
-        return _struct_of(StepReport, self)
+        return struct_from(StepReport, self)
 
     @classmethod
     def allocate(cls, n: int, device) -> StepOutputs:
         dtypes = {"reward": wp.float32, "success": wp.bool, "terminated": wp.bool, "truncated": wp.bool,
                   "pressing_force": wp.float32, "safety_cost": wp.float32}
         return cls(**{f.name: wp.zeros(n, dtype=dtypes.get(f.name, wp.int32), device=device) for f in fields(cls)})
-
-
-def _struct_of(cls, source):
-    """A ``cls`` struct whose fields are ``source``'s attributes of the same names."""
-    out = cls()
-    for name in cls.vars:
-        setattr(out, name, getattr(source, name))
-    return out

@@ -32,6 +32,7 @@ from kernels.layout import (TableLayout, WorldIndices, apply_world_layout, arm_b
 from kernels.placement import (MAX_OBJECTS, aabb_half_extent, boxes_overlap, child_stream, draw_goal_split,
                                draw_start_flips, fvec16, fvec17, ivec16, place_spaced, random_order, spaced_probability,
                                symmetric)
+from kernels.structs import struct_from
 from kernels.task import BlockGoals, EpisodeCounters, begin_episodes
 from scenes.layout import ARM_COORDS, ARM_JOINTS, FINGER_JOINTS, FINGER_Q, NUM_ARMS
 
@@ -514,11 +515,9 @@ def episode_start(*, episode_index: wp.array, table_gap: wp.array, base_offset: 
                   object_active: wp.array, goals: wp.array, num_handovers: wp.array, object_table: wp.array,
                   goal_table: wp.array) -> EpisodeStart:
     """The arrays a reset writes as one :class:`EpisodeStart`."""
-    out = EpisodeStart()
-    out.episode_index, out.table_gap, out.base_offset = episode_index, table_gap, base_offset
-    out.num_objects, out.object_active, out.goals = num_objects, object_active, goals
-    out.num_handovers, out.object_table, out.goal_table = num_handovers, object_table, goal_table
-    return out
+    return struct_from(EpisodeStart, episode_index=episode_index, table_gap=table_gap, base_offset=base_offset,
+                       num_objects=num_objects, object_active=object_active, goals=goals, num_handovers=num_handovers,
+                       object_table=object_table, goal_table=goal_table)
 
 
 def clear_solver_warmstart(*, reset_mask: wp.array, qacc_warmstart: wp.array):

@@ -205,6 +205,4 @@ def task_rule(config, *, fall_z: float, table_hit_z: float, **values) -> TaskRul
 
 def block_goals(*, object_active: wp.array, goals: wp.array, num_objects: wp.array) -> BlockGoals:
     """The blocks in play and their goals as one :class:`BlockGoals`."""
-    blocks = BlockGoals()
-    blocks.object_active, blocks.goals, blocks.num_objects = object_active, goals, num_objects
-    return blocks
+    return struct_from(BlockGoals, object_active=object_active, goals=goals, num_objects=num_objects)
