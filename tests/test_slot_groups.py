@@ -128,25 +128,29 @@ def test_demo_and_online_rows_of_one_extent_run_together():
         assert extents[a:b].eq(k).all()
     assert batch.gap.gt(0.5).sum() == 16 == sac.demo_rows()  # the demo rows, all kept
     assert batch.gap[:24].gt(0.5).sum() == 8 and batch.gap[24:40].gt(0.5).sum() == 0
+    from train.sac import SACConfig
+
+    with pytest.raises(ValueError, match="SACConfig.slot_group_quanta must be >= 1, got 0"):
+        SACConfig(slot_group_quanta=0)
     with pytest.raises(ValueError, match="holds 40 rows, the part 48"):
         sac.make_batch(online, None, demos, (((1, 40),), ((1, 16),)))
 
 
-@pytest.mark.parametrize("slot_groups", [True, False])
-def test_the_runner_runs_each_row_group_at_its_own_extent(tmp_path, slot_groups):
+@pytest.mark.parametrize("slot_groups,quanta", [(True, 16), (True, 2), (False, 16)])
+def test_the_runner_runs_each_row_group_at_its_own_extent(tmp_path, slot_groups, quanta):
     from train.cli import build_configs, build_runner, parse_args
 
     config = tmp_path / "tiny.yaml"
     config.write_text(TINY_YAML)
     configs = build_configs(parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir",
                                         str(tmp_path / "run"), "--config", str(config)]))
-    configs["sac"] = dataclasses.replace(configs["sac"], slot_groups=slot_groups)
+    configs["sac"] = dataclasses.replace(configs["sac"], slot_groups=slot_groups, slot_group_quanta=quanta)
     runner = build_runner(configs)
     obs = runner.env.reset()
     for _ in range(3):
         obs = runner.collect(obs)
-    runner.replay.mask[:, :4, 1:] = 0.0  # worlds 0-3 hold one active slot, worlds 4-7 two
-    runner.replay.extent[:, :4] = 1
+    runner.replay.mask[:, :3, 1:] = 0.0  # worlds 0-2 hold one active slot, worlds 3-7 two
+    runner.replay.extent[:, :3] = 1
     seen = []
     step = runner.agent.update_batch
     runner.agent.update_batch = lambda batch: seen.append(batch) or step(batch)
@@ -156,7 +160,8 @@ def test_the_runner_runs_each_row_group_at_its_own_extent(tmp_path, slot_groups)
         extents = row_extent(batch.mask)
         if slot_groups:
             assert {k for _, _, k in batch.groups} <= {1, 2} and batch.groups[-1][1] == 32
+            assert all((b - a) % (32 // quanta) == 0 for a, b, _ in batch.groups)  # multiples of batch / quanta
             for a, b, k in batch.groups:
-                assert extents[a:b].eq(k).all() and batch.world[a:b].lt(4).eq(k == 1).all()
+                assert extents[a:b].eq(k).all() and batch.world[a:b].lt(3).eq(k == 1).all()
         else:
             assert batch.groups is None and batch.mask.shape[1] == 2

@@ -87,8 +87,8 @@ class SACConfig:
     """torch.compile's mode when ``compile``: default, reduce-overhead (CUDA graphs of its own), ..."""
     update_mode: str = "auto"
     """auto (:func:`resolve_update_mode`: cuda_graph on one CUDA device, else eager), eager, or
-    cuda_graph: the update (losses, backward passes, Adam, α, Polyak) captured once per slot count
-    and replayed (:mod:`train.graphed`; needs a fixed batch size and one process; on the CPU the same
+    cuda_graph: the update (losses, backward passes, Adam, α, Polyak) captured once per batch layout
+    (slot count, or row groups) and replayed (:mod:`train.graphed`; needs a fixed batch size and one process; on the CPU the same
     static-buffer path runs uncaptured)."""
     bf16: bool = False
     """bfloat16 autocast of the forward passes (CUDA only)."""
