@@ -71,13 +71,17 @@ class EpisodeState:
     """(N,) int32 1: the running episode counts for the success statistics and curricula; 0 once its step
     counter was set from outside (e.g. rsl-rl's ``init_at_random_ep_len``: a cut-short episode is no
     evidence of the policy's skill)."""
+    table_gap: wp.array  # (N,) float32 the episode's gap between the tables [m] (the simulation poses it)
+    base_offset: wp.array  # (N, 2) vec3 each arm's base offset (forward, left [m], yaw [rad]) in its own frame
+    object_active: wp.array  # (N, K) int32 1: the block is in play, 0: its slot is parked
 
     def counters(self) -> EpisodeCounters:
         """The episode counters as the task kernels' one argument (``kernels.task.EpisodeCounters``)."""
         return struct_from(EpisodeCounters, self)
 
     @classmethod
-    def allocate(cls, n: int, k: int, device) -> EpisodeState:
+    def allocate(cls, n: int, k: int, device, gap: float = 0.0) -> EpisodeState:
+        """Zeroed state of ``n`` worlds of ``k`` slots, every table gap ``gap`` [m] until a reset draws one."""
         def z(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=device)
 
@@ -89,6 +93,8 @@ class EpisodeState:
             episode_index=z(n, wp.int32), episode_step=z(n, wp.int32), success_steps=z(n, wp.int32),
             idle_count=z(n, wp.int32), last_object_pos=z((n, k), wp.vec3),
             episode_counts=wp.ones(n, dtype=wp.int32, device=device),
+            table_gap=wp.full(n, gap, dtype=wp.float32, device=device), base_offset=z((n, NUM_ARMS), wp.vec3),
+            object_active=z((n, k), wp.int32),
         )
 
 

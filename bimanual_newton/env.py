@@ -51,8 +51,10 @@ class BimanualEnv:
         self.config = cfg = config or EnvConfig()
         self.device = resolve_device(device)
         self.num_envs = n = int(num_envs)
-        self.sim = Simulation(build_scene(n, cfg.scene, self.device), cfg.sim,
-                              measure_finger_forces=cfg.safety.enabled)
+        scene = build_scene(n, cfg.scene, self.device)
+        self.episode = EpisodeState.allocate(n, cfg.scene.max_objects, scene.model.device, gap=scene.gap)
+        """Per-world episode state (actions, TCP targets, goals, counters, the layout the simulation poses)."""
+        self.sim = Simulation(scene, cfg.sim, measure_finger_forces=cfg.safety.enabled, episode=self.episode)
         self.sim.use_graph = False  # the env captures its whole step instead
         self.ik = ArmIK(self.sim, cfg.ik)
         self.max_objects = k = cfg.scene.max_objects
@@ -61,8 +63,6 @@ class BimanualEnv:
         self.max_episode_length = cfg.task.steps_per_object * limit_objects
         dev = self.sim.device
 
-        self.episode = EpisodeState.allocate(n, k, dev)
-        """Per-world episode state (actions, TCP targets, goals, counters)."""
         self.outputs = StepOutputs.allocate(n, dev)
         """What the last control step reported per world."""
         self.obs_buf = ObservationBuffers(n, k, dev)
@@ -107,7 +107,7 @@ class BimanualEnv:
             "episode_length": wp.to_torch(out.episode_length),
             "final_observation": self._final_obs,
             "curriculum": self.curriculum,
-            "table_gap": wp.to_torch(self.sim.table_gap),  # of the episode now running
+            "table_gap": wp.to_torch(self.episode.table_gap),  # of the episode now running
             "end_reason": wp.to_torch(out.end_reason),  # scenes.layout.END_REASONS[code]; 0 while running
             "safety_cost": wp.to_torch(out.safety_cost),  # taken off the reward (SafetyConfig); 0 when off
             "pressing_force": wp.to_torch(out.pressing_force),  # largest upward finger force [N]; 0 when off
@@ -226,15 +226,15 @@ class BimanualEnv:
         """The kernels' structs, built once from the configs and the env's buffers (none of which is ever
         reassigned; the physics state, double-buffered, is passed to each launch instead)."""
         sim, idx, ep, t, top = self.sim, self.sim.scene.indices, self.episode, self.config.task, self.config.scene.table_top
-        self._action_inputs = action_inputs(rule=self._action_rule, layout=sim.layout, table_gap=sim.table_gap,
+        self._action_inputs = action_inputs(rule=self._action_rule, layout=sim.layout, table_gap=ep.table_gap,
                                             tcp_vel=ep.tcp_vel, arm_q_start=idx.arm_q_start)
         self._task_rule = task_rule(t, fall_z=top - t.fall_height, table_hit_z=top + PAD_HALF_HEIGHT + t.table_contact_height)
-        self._blocks = block_goals(object_active=sim.object_active, goals=ep.goals, num_objects=ep.num_objects)
+        self._blocks = block_goals(object_active=ep.object_active, goals=ep.goals, num_objects=ep.num_objects)
         self._counters = ep.counters()
         self._report = self.outputs.report()
         self._episode_start = episode_start(
-            episode_index=ep.episode_index, table_gap=sim.table_gap, base_offset=sim.base_offset,
-            num_objects=ep.num_objects, object_active=sim.object_active, goals=ep.goals, num_handovers=ep.num_handovers,
+            episode_index=ep.episode_index, table_gap=ep.table_gap, base_offset=ep.base_offset,
+            num_objects=ep.num_objects, object_active=ep.object_active, goals=ep.goals, num_handovers=ep.num_handovers,
             object_table=ep.object_table, goal_table=ep.goal_table)
         self._reset_stage = ResetStage(
             curriculum=self.curriculum_buf, sampling=self._sampling, index=sim.world_indices, episode=self._episode_start,
@@ -243,7 +243,7 @@ class BimanualEnv:
             object_q_start=idx.object_q_start, counters=self._counters, blocks=self._blocks,
             success_distance=t.success_distance, in_cohort=self.in_cohort, pacing=self.curriculum_pacing_buf)
         self._observation_layout = observation_layout(
-            arm_q_start=idx.arm_q_start, object_q_start=idx.object_q_start, object_active=sim.object_active,
+            arm_q_start=idx.arm_q_start, object_q_start=idx.object_q_start, object_active=ep.object_active,
             table_top=top, hide_partner_arm=t.hide_partner_arm)
         self._observe_stage = ObserveStage(
             arm_q_start=idx.arm_q_start, arm_root_joint=idx.arm_root_joint, joint_X_p=sim.model.joint_X_p, dh=self.ik.dh,

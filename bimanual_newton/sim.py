@@ -24,6 +24,7 @@ from scenes.config import SceneConfig
 from scenes.layout import NUM_ARMS
 from scenes.scene import Scene
 
+from .buffers import EpisodeState
 from .config import SimConfig
 
 
@@ -72,7 +73,8 @@ def resolve_device(device: str | None) -> str:
 class Simulation:
     """Physics of all worlds of a :class:`~scenes.scene.Scene`."""
 
-    def __init__(self, scene: Scene, config: SimConfig | None = None, measure_finger_forces: bool = False):
+    def __init__(self, scene: Scene, config: SimConfig | None = None, measure_finger_forces: bool = False,
+                 episode=None):
         self.scene = scene
         self.config = config = config or SimConfig()
         self.model = model = scene.model
@@ -116,12 +118,14 @@ class Simulation:
         cfg = scene.config
         n, k = self.num_worlds, cfg.max_objects
         self.layout = table_layout(cfg)
-        self.table_gap = wp.full(n, scene.gap, dtype=wp.float32, device=self.device)
-        """(N,) table gap of each world [m]; applied by :meth:`apply_layout`."""
-        self.base_offset = wp.zeros((n, NUM_ARMS), dtype=wp.vec3, device=self.device)
-        """(N, 2) base offset (forward, left [m], yaw [rad]) of each arm in its own frame."""
-        self.object_active = wp.zeros((n, k), dtype=wp.int32, device=self.device)
-        """(N, K) 1 for blocks in play; 0 parks the slot."""
+        if episode is None:  # a simulation on its own keeps its worlds' layout itself
+            episode = EpisodeState.allocate(n, k, self.device, gap=scene.gap)
+        self.table_gap = episode.table_gap
+        """(N,) table gap of each world [m], the episode's (``EpisodeState``); applied by :meth:`apply_layout`."""
+        self.base_offset = episode.base_offset
+        """(N, 2) base offset (forward, left [m], yaw [rad]) of each arm in its own frame, the episode's."""
+        self.object_active = episode.object_active
+        """(N, K) 1 for blocks in play; 0 parks the slot (the episode's)."""
         self.park_position = wp.array([cfg.park_position(s) for s in range(k)], dtype=wp.vec3, device=self.device)
         self._all_worlds = wp.ones(n, dtype=wp.int32, device=self.device)
         self.ramp_drive = cfg.panda.arm_drive == "ramp"

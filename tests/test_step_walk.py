@@ -28,3 +28,6 @@ def test_a_reset_enters_the_kernels_through_two_wrappers():
     assert summary["reset_kernel_files"] == ["kernels/observations.py", "kernels/reset.py"]
     assert summary["reset_calls"] == 2
     assert int(wp.to_torch(env.episode.episode_step).max()) == 0
+    # The layout a reset draws is the episode's; the simulation poses the same arrays (no copy).
+    for name in ("table_gap", "base_offset", "object_active"):
+        assert getattr(env.sim, name) is getattr(env.episode, name)
