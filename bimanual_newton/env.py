@@ -18,8 +18,7 @@ import warp as wp
 from kernels.actions import action_inputs, action_rule, apply_actions, smooth_tcp_targets, start_substep_targets
 from kernels.curriculum import (PACING_COUNTS, PACING_OPEN, PACING_STEPS, accumulate_episode_stats,
                                 count_cohort_episodes, opened_pacing)
-from kernels.observations import (ObserveStage, compute_observations, observation_layout, observe_worlds,
-                                  update_tcp_motion)
+from kernels.observations import ObserveStage, observation_layout, observe_state, observe_tcp_motion, observe_worlds
 from kernels.reset import ResetStage, episode_start, restart_worlds
 from kernels.safety import force_rule, penalise_finger_forces
 from kernels.task import block_goals, evaluate_task, task_rule
@@ -242,14 +241,13 @@ class BimanualEnv:
             arm_root_joint=idx.arm_root_joint, rot_in_base=down_rotation_in_base(), tcp_target_rot=ep.tcp_target_rot,
             object_q_start=idx.object_q_start, counters=self._counters, blocks=self._blocks,
             success_distance=t.success_distance, in_cohort=self.in_cohort, pacing=self.curriculum_pacing_buf)
-        self._observation_layout = observation_layout(
+        observations = observation_layout(
             arm_q_start=idx.arm_q_start, object_q_start=idx.object_q_start, object_active=ep.object_active,
             table_top=top, hide_partner_arm=t.hide_partner_arm)
         self._observe_stage = ObserveStage(
             arm_q_start=idx.arm_q_start, arm_root_joint=idx.arm_root_joint, joint_X_p=sim.model.joint_X_p, dh=self.ik.dh,
             tcp_in_link7=self.ik.tcp_in_link7, tcp_pose=self.ik.tcp_pose, inv_control_dt=1.0 / sim.config.control_dt,
-            tcp_prev=ep.tcp_prev, tcp_vel=ep.tcp_vel, tcp_target=ep.tcp_target, goals=ep.goals,
-            layout=self._observation_layout)
+            tcp_prev=ep.tcp_prev, tcp_vel=ep.tcp_vel, tcp_target=ep.tcp_target, goals=ep.goals, layout=observations)
 
     def _substep_ik(self):
         """Before each substep (``ActionConfig.substep_ik``): the target a share closer to the command, then its IK."""
@@ -268,16 +266,10 @@ class BimanualEnv:
                       counters=self._counters, report=self._report)
 
     def _compute_observations(self, buf: ObservationBuffers):
-        compute_observations(tcp_pose=self.ik.tcp_pose, tcp_vel=self.episode.tcp_vel, joint_q=self.sim.state_0.joint_q,
-                             goals=self.episode.goals, layout=self._observation_layout, out=buf.arrays)
+        observe_state(joint_q=self.sim.state_0.joint_q, stage=self._observe_stage, out=buf.arrays)
 
     def _update_tcp_motion(self, reset_mask: wp.array, update_unmasked: bool):
-        ep = self.episode
-        update_tcp_motion(
-            tcp_pose=self.ik.tcp_pose, reset_mask=reset_mask, update_unmasked=update_unmasked,
-            inv_control_dt=1.0 / self.sim.config.control_dt, tcp_prev=ep.tcp_prev, tcp_vel=ep.tcp_vel,
-            tcp_target=ep.tcp_target,
-        )
+        observe_tcp_motion(stage=self._observe_stage, reset_mask=reset_mask, update_unmasked=update_unmasked)
 
     def _count_finished_episodes(self):
         """Add the episodes that ended this step to the statistics, then let the curricula advance."""

@@ -223,13 +223,25 @@ class ObserveStage:
     layout: ObservationLayout
 
 
+def observe_tcp_motion(*, stage: ObserveStage, reset_mask: wp.array, update_unmasked: bool):
+    """:func:`update_tcp_motion` on the stage's arrays (TCP poses already current)."""
+    s = stage
+    update_tcp_motion(tcp_pose=s.tcp_pose, reset_mask=reset_mask, update_unmasked=update_unmasked,
+                      inv_control_dt=s.inv_control_dt, tcp_prev=s.tcp_prev, tcp_vel=s.tcp_vel, tcp_target=s.tcp_target)
+
+
+def observe_state(*, joint_q: wp.array, stage: ObserveStage, out: Observations):
+    """:func:`compute_observations` of every world from the stage's arrays into ``out``."""
+    s = stage
+    compute_observations(tcp_pose=s.tcp_pose, tcp_vel=s.tcp_vel, joint_q=joint_q, goals=s.goals, layout=s.layout,
+                         out=out)
+
+
 def observe_worlds(*, joint_q: wp.array, reset_mask: wp.array, stage: ObserveStage, out: Observations):
     """After a reset of the worlds in ``reset_mask``: TCP poses (forward kinematics), their motion
     history restarted there, and every world's observations into ``out``."""
     s = stage
     tcp_poses(joint_q=joint_q, arm_q_start=s.arm_q_start, arm_root_joint=s.arm_root_joint, joint_X_p=s.joint_X_p,
               dh=s.dh, tcp_in_link7=s.tcp_in_link7, tcp_pose=s.tcp_pose)
-    update_tcp_motion(tcp_pose=s.tcp_pose, reset_mask=reset_mask, update_unmasked=False, inv_control_dt=s.inv_control_dt,
-                      tcp_prev=s.tcp_prev, tcp_vel=s.tcp_vel, tcp_target=s.tcp_target)
-    compute_observations(tcp_pose=s.tcp_pose, tcp_vel=s.tcp_vel, joint_q=joint_q, goals=s.goals, layout=s.layout,
-                         out=out)
+    observe_tcp_motion(stage=s, reset_mask=reset_mask, update_unmasked=False)
+    observe_state(joint_q=joint_q, stage=s, out=out)

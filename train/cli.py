@@ -28,7 +28,7 @@ import torch
 
 from bimanual_newton import config_flags as flags
 from bimanual_newton.cli import ArgumentParser, check_device, configure_warp, one_line_errors
-from bimanual_newton.config import EnvConfig, config_from_dict  # the project's one config loader
+from bimanual_newton.config import EnvConfig, config_from_dict, finger_force_limit  # the project's one config loader
 from bimanual_newton.toy import ToyConfig
 
 from .checkpoint import CheckpointError, check_resumable, config_changes, describe, read_checkpoint, saved_defaults
@@ -292,7 +292,7 @@ def main(argv=None):
                 provenance = runner.init_from(args.init_from, saved)
                 print(f"fine-tuning from {args.init_from} ({saved['agent']['updates']:,} updates, written with "
                       f"{describe(provenance)}) into {runner.train.log_dir}"
-                      f"{'; safety constraints on' if safety_on(configs['env']) else ''}", flush=True)
+                      f"{'; safety constraints on' if finger_force_limit(configs['env']) is not None else ''}", flush=True)
             elif args.init_from:
                 runner.init_from(args.init_from, saved)
         if distributed.is_main:
@@ -312,12 +312,6 @@ def main(argv=None):
     finally:
         shutdown_distributed()
     return runner
-
-
-def safety_on(env_config) -> bool:
-    """Whether the env's safety constraints are on (the toy env has none)."""
-    safety = getattr(env_config, "safety", None)
-    return bool(safety is not None and safety.enabled)
 
 
 def learner_line(runner: Runner) -> str:

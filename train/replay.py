@@ -120,8 +120,9 @@ class ReplayBuffer:
         self.truncated[r] = truncated
         self.valid[r] = valid
         self.gap[r] = gap
-        torch.maximum(self.slot_extent, slot_extent(mask), out=self.slot_extent)
-        self.extent[r] = row_extent(mask).clamp(min=1).to(torch.uint8)
+        extent = row_extent(mask)
+        torch.maximum(self.slot_extent, extent.amax(), out=self.slot_extent)
+        self.extent[r] = extent.clamp(min=1).to(torch.uint8)
         if cost is None:
             self.cost[r].zero_()
         else:

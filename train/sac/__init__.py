@@ -445,14 +445,15 @@ class SAC:
         """``batch`` (rows in ``groups`` order, (extent, rows) each) with the rows of one extent
         together, extents ascending, cut to the largest extent and its ``groups`` set."""
         extents = sorted({extent for extent, _ in groups})
-        starts = [0]
-        for _, rows in groups:
-            starts.append(starts[-1] + rows)
-        order = [range(starts[i], starts[i + 1]) for e in extents for i, (x, _) in enumerate(groups) if x == e]
         if [extent for extent, _ in groups] != sorted(extent for extent, _ in groups):
             key = tuple(groups)
             if key not in self._row_orders:
-                self._row_orders[key] = torch.tensor([r for part in order for r in part], device=self.device)
+                starts = [0]
+                for _, rows in groups:
+                    starts.append(starts[-1] + rows)
+                order = [r for e in extents for i, (x, _) in enumerate(groups) if x == e
+                         for r in range(starts[i], starts[i + 1])]
+                self._row_orders[key] = torch.tensor(order, device=self.device)
             index = self._row_orders[key]
             batch = dataclasses.replace(batch, **{f.name: getattr(batch, f.name)[index] for f in dataclasses.fields(Batch)
                                                   if isinstance(getattr(batch, f.name), torch.Tensor)})
