@@ -17,6 +17,7 @@ host sync in either shows up as ``host_syncs``. One JSON line per variant.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import time
@@ -24,7 +25,8 @@ import time
 import torch
 
 from bimanual_newton.toy import make_toy_env
-from train.cli import build_configs, build_runner, parse_args
+from train.config import load_config, parse_args
+from train.runner import build_runner
 from train.replay import trim_slots
 
 GRAPH = ["--update-mode", "cuda_graph"]
@@ -75,7 +77,7 @@ def host_syncs(fn) -> str:
 
 def runner_batch(runner):
     """The batch the runner's next update draws (row groups included when ``slot_groups`` is on)."""
-    plans = runner.slot_plans(None) if runner.agent.config.slot_groups else None
+    plans = runner.slots.plans(runner.agent, runner.replay) if runner.agent.config.slot_groups else None
     return runner.agent.make_batch(runner.replay, runner.generator, plans=plans)
 
 
@@ -85,8 +87,8 @@ def update_flops(runner) -> int:
 
     agent = runner.agent
     batch = runner_batch(runner)
-    if batch.groups is None and runner.slots < batch.mask.shape[-1]:
-        batch = trim_slots(batch, runner.slots)
+    if batch.groups is None and runner.slots.count < batch.mask.shape[-1]:
+        batch = trim_slots(batch, runner.slots.count)
     with FlopCounterMode(display=False) as counter:
         agent._update(batch, True)
     return counter.get_total_flops()
@@ -96,16 +98,16 @@ def filled_runner(flags: list[str], active: int, args):
     """A toy-env runner with ``flags``, its replay filled (``args.mix`` of the steps at one block more)."""
     argv = ["--env", "toy", "--num-envs", str(args.num_envs), "--device", args.device, "--batch-size",
             str(args.batch_size), "--symmetry", args.symmetry, "--relabel", args.relabel, "--log-dir", "/tmp/sac_speed"]
-    configs = build_configs(parse_args(argv + flags))
-    configs["env"] = type(configs["env"])(**{**configs["env"].__dict__, "num_objects": active})
-    runner = build_runner(configs)
+    config = load_config(parse_args(argv + flags))
+    config = dataclasses.replace(config, env=dataclasses.replace(config.env, num_objects=active))
+    runner = build_runner(config)
     obs = runner.env.reset()
     mixed = int(round(args.mix * args.fill_steps))  # the last steps at one block more (a curriculum at active + mix)
     for _ in range(args.fill_steps - mixed):
         obs = runner.collect(obs)
     if mixed:
         runner.env = make_toy_env(args.num_envs, args.device,
-                                  type(configs["env"])(**{**configs["env"].__dict__, "num_objects": active + 1}))
+                                  dataclasses.replace(config.env, num_objects=active + 1))
         obs = runner.env.reset()
         for _ in range(mixed):
             obs = runner.collect(obs)
@@ -115,7 +117,7 @@ def filled_runner(flags: list[str], active: int, args):
 def time_variant(name: str, active: int, args) -> dict:
     runner = filled_runner(VARIANTS[name], active, args)
     if args.all_slots or name.endswith("-all"):
-        runner.slots = runner.env.max_objects
+        runner.slots.count = runner.env.max_objects
     cuda = runner.device.type == "cuda"
     sync = torch.cuda.synchronize if cuda else (lambda: None)
 
@@ -134,7 +136,7 @@ def time_variant(name: str, active: int, args) -> dict:
     flops = update_flops(runner)
     row = {"bench": "sac_speed", "variant": name, "flags": " ".join(VARIANTS[name]), "active": active,
            "mix": args.mix, "stored_extents": runner.replay.extent_counts().tolist(),
-           "slots_run": runner.slots, "tflop_per_update": round(flops / 1e12, 3),
+           "slots_run": runner.slots.count, "tflop_per_update": round(flops / 1e12, 3),
            "tflop_per_s": round(flops * args.updates / dt / 1e12, 1),
            "device": torch.cuda.get_device_name() if cuda else "cpu", "batch": args.batch_size,
            "symmetry": args.symmetry, "relabel": args.relabel, "tokens": runner.env.max_objects,

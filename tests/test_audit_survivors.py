@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from tests.test_train_slots import SMALL, prefix_batch
-from train import cli
+from train.config import load_config, parse_args
 from train.checkpoint import read_checkpoint, saved_defaults
 from train.evaluation.rounds import Round
 from train.evaluation.strata import Counts
@@ -44,8 +44,8 @@ def test_a_resume_seeds_the_env_with_the_new_seed(tmp_path):
     runner.run()
     path = str(tmp_path / "run" / "checkpoint.pt")
     saved = read_checkpoint(path)
-    configs = cli.build_configs(cli.parse_args(["--resume", path, "--seed", "5"]), saved_defaults(saved))
-    assert configs["train"].seed == 5 and configs["env"].seed == 5, "the saved env seed was kept"
+    config = load_config(parse_args(["--resume", path, "--seed", "5"]), saved_defaults(saved))
+    assert config.train.seed == 5 and config.env.seed == 5, "the saved env seed was kept"
     assert saved["configs"]["env"]["seed"] == 0
 
 

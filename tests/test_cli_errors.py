@@ -15,6 +15,8 @@ import pytest
 
 from tests.toy_runs import TINY_TOY_YAML
 from train import cli
+from train.config import load_config, parse_args
+from train.runner import build_runner
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -28,7 +30,7 @@ def files(tmp_path_factory):
     (d / "sections.yaml").write_text("bogus: {a: 1}\n")
     (d / "syntax.yaml").write_text("train: {num_envs: [1,\n")
     (d / "list.yaml").write_text("- 1\n- 2\n")
-    runner = cli.build_runner(cli.build_configs(cli.parse_args(
+    runner = build_runner(load_config(parse_args(
         ["--env", "toy", "--device", "cpu", "--num-envs", "8", "--config", str(d / "tiny.yaml"),
          "--log-dir", str(d / "run")])))
     (d / "run").mkdir()

@@ -16,10 +16,12 @@ from bimanual_newton.config import CurriculumConfig, EnvConfig, TaskConfig
 from bimanual_newton.toy import ToyConfig
 from scenes.config import PandaConfig
 from train import cli, ppo
+from train.config import load_config, parse_args
+from train import config as run_config
 from train.networks import NetworkConfig, SYMMETRY_MODES
 from train.relabel import RelabelConfig
 from train.replay import ReplayConfig
-from train.runner import TrainConfig
+from train.config import TrainConfig
 from train.sac import SACConfig
 
 DEFAULTS = {"train": TrainConfig(), "sac": SACConfig(), "network": NetworkConfig(), "replay": ReplayConfig(),
@@ -100,11 +102,10 @@ def expected_configs(changes: dict) -> dict:
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_representative_command_lines_give_the_configs_written_by_hand(case):
     argv, changes = CASES[case]
-    configs = cli.build_configs(cli.parse_args(argv))
-    assert {name: dataclasses.asdict(config) for name, config in configs.items()} == expected_configs(changes)
+    assert load_config(parse_args(argv)).sections() == expected_configs(changes)
 
 
-def help_text(capsys, parse=cli.parse_args) -> str:
+def help_text(capsys, parse=parse_args) -> str:
     with pytest.raises(SystemExit) as exit_info:
         parse(["--help"])
     assert exit_info.value.code == 0
@@ -173,7 +174,7 @@ def unlike_default(name: str, default, choices: tuple | None) -> tuple[object, l
 def test_every_field_of_every_section_has_a_flag_that_sets_it():
     """For each leaf field: a value unlike its default, typed as the command line types it, comes back."""
     parser = tool_cli.ArgumentParser(prog="t")
-    sections = {**cli.SECTIONS, **cli.ENV_SECTIONS}
+    sections = {**run_config.SECTIONS, **run_config.ENV_SECTIONS}
     flags.add_config_flags(parser, sections)
     count = 0
     for section, cls in sections.items():
@@ -199,17 +200,17 @@ def nested(dest: str, value) -> dict:
 
 def test_short_flags_keep_their_syntax():
     """Switches take no value, --tf32 takes on|off, --log-alpha-clamp two numbers; each is its field's flag."""
-    for switch in cli.SWITCHES:
-        dest = cli.ALIASES[switch]
-        assert flags.config_values(cli.parse_args([switch])) == nested(dest, True)
+    for switch in run_config.SWITCHES:
+        dest = run_config.ALIASES[switch]
+        assert flags.config_values(parse_args([switch])) == nested(dest, True)
         with pytest.raises(SystemExit):
-            cli.parse_args([switch, "on"])  # no value: "on" is an unrecognised argument
-    assert flags.config_values(cli.parse_args(["--tf32", "off"])) == {"sac": {"tf32": False}}
+            parse_args([switch, "on"])  # no value: "on" is an unrecognised argument
+    assert flags.config_values(parse_args(["--tf32", "off"])) == {"sac": {"tf32": False}}
     with pytest.raises(SystemExit):
-        cli.parse_args(["--tf32"])
+        parse_args(["--tf32"])
     with pytest.raises(SystemExit):
-        cli.parse_args(["--log-alpha-clamp", "-20"])
-    assert sorted(cli.ALIASES) == sorted(SHORT_FLAGS)  # each one's field: CASES
+        parse_args(["--log-alpha-clamp", "-20"])
+    assert sorted(run_config.ALIASES) == sorted(SHORT_FLAGS)  # each one's field: CASES
 
 
 SHORT_FLAGS = ("--num-envs", "--device", "--seed", "--max-minutes", "--max-iterations", "--log-dir", "--symmetry",
@@ -238,10 +239,10 @@ def test_settings_layer_defaults_checkpoint_preset_yaml_flags(tmp_path):
              "network": {"width": 32, "heads": 4}, "env": {"task": {"idle_steps": 11}}}  # a checkpoint's sections
     yaml = tmp_path / "run.yaml"
     yaml.write_text("train: {log_every: 9}\nsac: {lr: 0.002}\nenv: {task: {idle_steps: 12, fall_height: 0.06}}\n")
-    args = cli.parse_args(["--preset", "cpu", "--config", str(yaml), "--batch-size", "128", "--env.task.fall-height",
+    args = parse_args(["--preset", "cpu", "--config", str(yaml), "--batch-size", "128", "--env.task.fall-height",
                            "0.07"])
-    configs = cli.build_configs(args, saved)
-    train, sac, net, task = configs["train"], configs["sac"], configs["network"], configs["env"].task
+    config = load_config(args, saved)
+    train, sac, net, task = config.train, config.sac, config.network, config.env.task
     assert (train.eval_every, train.log_every, train.num_envs) == (3, 9, 16)  # checkpoint, YAML over preset, preset
     assert (sac.batch_size, sac.lr, net.width, net.layers) == (128, 0.002, 64, 2)  # flag, YAML, preset over checkpoint
     assert (task.idle_steps, task.fall_height, task.steps_per_object) == (12, 0.07, 100)  # YAML, flag, default
@@ -274,12 +275,12 @@ def test_ppo_reads_the_shared_settings_from_their_homes(capsys):
     train = ppo.PPOTrainConfig()
     shared = ("device", "seed", "max_minutes", "max_iterations", "checkpoint_minutes")
     assert [getattr(train, k) for k in shared] == [getattr(TrainConfig(), k) for k in shared]
-    configs = ppo.build_configs(ppo.parse_args(["--device", "cpu", "--num-envs", "4", "--steps-per-env", "2",
+    config = ppo.load_config(ppo.parse_args(["--device", "cpu", "--num-envs", "4", "--steps-per-env", "2",
                                                 "--shaping", "--ppo.learning-rate", "0.0005",
                                                 "--network.hidden-dims", "64", "32", "--env.task.idle-steps", "9"]))
-    assert (configs["train"].device, configs["train"].num_envs, configs["train"].num_steps_per_env) == ("cpu", 4, 2)
-    assert configs["shaping"].enabled and configs["ppo"].learning_rate == 0.0005 and configs["ppo"].gamma == 0.98
-    assert configs["network"].hidden_dims == (64, 32) and configs["env"].task.idle_steps == 9
+    assert (config.train.device, config.train.num_envs, config.train.num_steps_per_env) == ("cpu", 4, 2)
+    assert config.shaping.enabled and config.ppo.learning_rate == 0.0005 and config.ppo.gamma == 0.98
+    assert config.network.hidden_dims == (64, 32) and config.env.task.idle_steps == 9
     text = help_text(capsys, ppo.parse_args)
     assert text.startswith("usage: python -m train.ppo ") and "\nppo (PPOConfig):\n" in text
     assert option_help(text, "--ppo.gamma").endswith(f"(default {SACConfig().gamma})")

@@ -23,7 +23,8 @@ from bimanual_newton.deploy import INPUT_NAMES, PolicyRunner, build_tokens, load
 from scenes import spaces
 from scenes.layout import FINGER_Q
 from tools import export_policy
-from train.cli import build_configs, build_runner, parse_args
+from train.config import load_config, parse_args
+from train.runner import build_runner
 from train.policy import load_policy
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -42,7 +43,7 @@ def files(tmp_path_factory):
     (d / "tiny.yaml").write_text(TINY_YAML)
     args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir", str(d / "run"),
                        "--config", str(d / "tiny.yaml")])
-    checkpoint = build_runner(build_configs(args)).save(str(d / "checkpoint.pt"))
+    checkpoint = build_runner(load_config(args)).save(str(d / "checkpoint.pt"))
     paths = {"checkpoint": checkpoint}
     for fmt, name in (("torchscript", "policy.pt"), ("onnx", "policy.onnx")):
         export_policy.main([checkpoint, "--format", fmt, "--out", str(d / name)])
@@ -236,7 +237,7 @@ def test_a_human_robot_export_ignores_the_partner_arm(tmp_path, files, states, y
     (tmp_path / "hr.yaml").write_text(TINY_YAML + yaml)
     args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir", str(tmp_path / "run"),
                        "--config", str(tmp_path / "hr.yaml"), "--symmetry", symmetry])
-    checkpoint = build_runner(build_configs(args)).save(str(tmp_path / "hr.pt"))
+    checkpoint = build_runner(load_config(args)).save(str(tmp_path / "hr.pt"))
     export_policy.main([checkpoint, "--format", "torchscript", "--out", str(tmp_path / "hr_policy.pt")])
     good = states[0].pieces[0]
     moved = {**good, "tcp_pos": good["tcp_pos"] + np.array([[0.0, 0.0, 0.0], [0.05, -0.05, 0.03]]),

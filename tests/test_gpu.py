@@ -76,19 +76,20 @@ def test_a_checkpoint_written_on_cuda_loads_on_the_cpu(tmp_path):
     capturable Adam) and exports with tools.export_policy."""
     from tests.toy_runs import TINY_TOY_YAML
     from tools.export_policy import main as export_main
-    from train import cli
+    from train.config import load_config, parse_args
+    from train.runner import build_runner
 
     yaml = tmp_path / "tiny.yaml"
     yaml.write_text(TINY_TOY_YAML)
     common = ["--env", "toy", "--num-envs", "8", "--config", str(yaml)]
-    runner = cli.build_runner(cli.build_configs(cli.parse_args(
+    runner = build_runner(load_config(parse_args(
         [*common, "--device", "cuda", "--max-iterations", "3", "--log-dir", str(tmp_path / "cuda_run")])))
     assert runner.device.type == "cuda"
     runner.run()
     path = tmp_path / "cuda_run" / "checkpoint.pt"
-    args = cli.parse_args([*common, "--device", "cpu", "--resume", str(path), "--max-iterations", "4",
+    args = parse_args([*common, "--device", "cpu", "--resume", str(path), "--max-iterations", "4",
                            "--log-dir", str(tmp_path / "cpu_run")])
-    resumed = cli.build_runner(cli.build_configs(args))
+    resumed = build_runner(load_config(args))
     resumed.load(str(path))
     resumed.run()
     assert resumed.iteration == 4

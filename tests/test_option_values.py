@@ -35,7 +35,8 @@ from scenes.panda import FINGER_TRAVEL
 from scenes.config import SceneConfig
 from tests.test_train_fast_update import random_batch
 from tests.test_train_sac_terms import batch_of_two, fake_sac
-from train import cli
+from train.config import load_config, parse_args
+from train.runner import build_runner
 from train.networks import NetworkConfig
 from train.relabel import RelabelConfig, keeps_hindsight_goal, relabel
 from train.replay import Batch, ReplayBuffer, ReplayConfig
@@ -352,9 +353,9 @@ def toy_runner(tmp_path, iterations: int, name: str = "run", **train):
     yaml.write_text("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
                     "sac: {batch_size: 32}\nreplay: {capacity: 4096}\n"
                     f"train: {yaml_flow(options)}\ntoy: {{scene: {{max_objects: 2}}}}\n")
-    args = cli.parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", str(iterations),
+    args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", str(iterations),
                            "--log-dir", str(tmp_path / name), "--config", str(yaml)])
-    return cli.build_runner(cli.build_configs(args))
+    return build_runner(load_config(args))
 
 
 def count_calls(obj, name: str) -> list:
@@ -377,7 +378,7 @@ def test_steps_per_iteration_2_steps_every_world_twice_per_iteration(tmp_path):
     assert len(steps) == 6 and runner.replay.added == 6 and runner.env_steps == 3 * 2 * 8
     assert runner.iteration == 3 and runner.agent.updates == 3
     # The replay ratio counts both steps: 32 x 1 / (8 x 2) = 2.
-    assert runner.replay_ratio == 2.0
+    assert runner.schedule.replay_ratio == 2.0
 
 
 @pytest.mark.parametrize("minutes, saves", [(1e-7, 3 + 1), (0.0, 1)])

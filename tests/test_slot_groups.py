@@ -138,14 +138,15 @@ def test_demo_and_online_rows_of_one_extent_run_together():
 
 @pytest.mark.parametrize("slot_groups,quanta", [(True, 16), (True, 2), (False, 16)])
 def test_the_runner_runs_each_row_group_at_its_own_extent(tmp_path, slot_groups, quanta):
-    from train.cli import build_configs, build_runner, parse_args
+    from train.config import load_config, parse_args
+    from train.runner import build_runner
 
     config = tmp_path / "tiny.yaml"
     config.write_text(TINY_YAML)
-    configs = build_configs(parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir",
-                                        str(tmp_path / "run"), "--config", str(config)]))
-    configs["sac"] = dataclasses.replace(configs["sac"], slot_groups=slot_groups, slot_group_quanta=quanta)
-    runner = build_runner(configs)
+    run = load_config(parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir",
+                                  str(tmp_path / "run"), "--config", str(config)]))
+    run = dataclasses.replace(run, sac=dataclasses.replace(run.sac, slot_groups=slot_groups, slot_group_quanta=quanta))
+    runner = build_runner(run)
     obs = runner.env.reset()
     for _ in range(3):
         obs = runner.collect(obs)

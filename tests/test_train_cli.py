@@ -32,7 +32,7 @@ def test_main_saves_the_final_checkpoint_once(tmp_path, monkeypatch):
 def test_a_resume_reads_its_checkpoint_once(tmp_path, monkeypatch, start):
     """``--resume`` / ``--init-from``: the file is read (and checked) once, before the env is built, and
     that state is what the runner restores: its counters come back."""
-    from train import checkpoint, runner as runner_module
+    from train import checkpoint, config as run_config, runner as runner_module
 
     (tmp_path / "tiny.yaml").write_text(TINY_TOY_YAML)
     base = ["--env", "toy", "--device", "cpu", "--num-envs", "8", "--config", str(tmp_path / "tiny.yaml")]
@@ -40,7 +40,7 @@ def test_a_resume_reads_its_checkpoint_once(tmp_path, monkeypatch, start):
     reads = []
     real_read = checkpoint.read_checkpoint
     counting = lambda path, device="cpu": reads.append(path) or real_read(path, device)  # noqa: E731
-    monkeypatch.setattr(cli, "read_checkpoint", counting)
+    monkeypatch.setattr(run_config, "read_checkpoint", counting)
     monkeypatch.setattr(runner_module, "read_checkpoint", counting)
     path = str(tmp_path / "run" / "checkpoint.pt")
     again = cli.main(base + [start, path, "--max-iterations", "3", "--log-dir", str(tmp_path / "again")])

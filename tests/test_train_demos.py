@@ -132,15 +132,11 @@ def test_each_part_is_relabelled_from_its_own_replay_by_the_same_rule():
 def test_a_resumed_run_refills_its_demos(tmp_path):
     """Demos 40 on 8 toy worlds: each collection runs the toy's 25-step time limit (more than the 5
     steps 40 transitions need), before training and again after the resume (the ring starts empty)."""
-    first = tiny_toy_runner(tmp_path / "run", 3)
-    first.train = type(first.train)(**{**first.train.__dict__, "demos": 40})
-    first.demos = demo_replay(40, first.env, "cpu")
+    first = tiny_toy_runner(tmp_path / "run", 3, flags=("--demos", "40"))
     first.run()
     assert len(first.demos) == 8 * 25
     stats_before = first.env.episode_stats.clone()
-    resumed = tiny_toy_runner(tmp_path / "run", 5)
-    resumed.train = type(resumed.train)(**{**resumed.train.__dict__, "demos": 40})
-    resumed.demos = demo_replay(40, resumed.env, "cpu")
+    resumed = tiny_toy_runner(tmp_path / "run", 5, flags=("--demos", "40"))
     resumed.load(str(tmp_path / "run" / "checkpoint.pt"))
     assert len(resumed.demos) == 0
     resumed.run()
@@ -158,18 +154,18 @@ def test_after_a_count_change_the_next_demo_batch_holds_rows_of_the_new_count(tm
     from scenes.config import SceneConfig
     from scenes.layout import PACING
     from train.replay import ReplayConfig
-    from train.runner import Runner, TrainConfig
+    from train.config import RunConfig, TrainConfig
+    from train.runner import build_runner
 
     cfg = EnvConfig(task=TaskConfig(steps_per_object=3), scene=SceneConfig(max_objects=2),
                     curriculum=CurriculumConfig(objects_final=2.0, mode="fixed"), seed=5)
-    env = make_env(2, device="cpu", config=cfg)
-    agent = SAC(SACConfig(batch_size=64, demo_fraction=0.5), NetworkConfig(width=16, heads=2, layers=1,
-                                                                            feedforward=16, head_hidden=16), "cpu",
-                task=cfg.task, scene=cfg.scene)
-    replay = ReplayBuffer(ReplayConfig(capacity=256), 2, 2, "cpu")
-    train = TrainConfig(num_envs=2, max_iterations=3, warmup_steps=1, update_ramp=0.0, updates_per_iteration=1,
-                        log_every=50, side_env=False, demo_follow=follow, log_dir=str(tmp_path / "run"))
-    runner = Runner(env, agent, replay, train)
+    train = TrainConfig(num_envs=2, device="cpu", max_iterations=3, warmup_steps=1, update_ramp=0.0,
+                        updates_per_iteration=1, log_every=50, side_env=False, demo_follow=follow,
+                        log_dir=str(tmp_path / "run"))
+    runner = build_runner(RunConfig(train=train, sac=SACConfig(batch_size=64, demo_fraction=0.5),
+                                    network=NetworkConfig(width=16, heads=2, layers=1, feedforward=16, head_hidden=16),
+                                    replay=ReplayConfig(capacity=256), env=cfg))
+    env, agent, replay = runner.env, runner.agent, runner.replay
     steps = []
     collect = runner.collect_demos
 
@@ -219,10 +215,8 @@ def test_the_learners_slots_cover_demo_rows_with_more_blocks_than_any_online_row
     runner.replay, runner.demos = online, demos
     obs_mask = torch.zeros(8, 2)
     obs_mask[:, 0] = 1.0
-    runner.update_slots(obs_mask)
-    assert runner.slots == 2
+    assert runner.slots.cover(obs_mask, runner.replay, runner.demos) == 2
     losses = runner.update()
     assert all(torch.isfinite(v).all() for v in losses.values())
     runner.demos = None
-    runner.update_slots(obs_mask)
-    assert runner.slots == 1
+    assert runner.slots.cover(obs_mask, runner.replay, runner.demos) == 1

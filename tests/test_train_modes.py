@@ -10,6 +10,8 @@ import torch
 from tests.test_train_slots import SMALL, prefix_batch
 from tests.toy_runs import tiny_toy_runner
 from train import cli
+from train.config import load_config, parse_args
+from train.runner import build_runner
 from train.distributed import Distributed
 from train.relabel import RelabelConfig
 from train.sac import SAC, SACConfig, resolve_update_mode
@@ -54,15 +56,14 @@ def test_a_failed_capture_falls_back_to_eager_under_auto_only(mode, capsys):
     assert bool(out["nonfinite/ok"]) and any(not torch.equal(a, b) for a, b in zip(before, agent.critic.parameters()))
 
 
-def test_cuda_graph_under_torchrun_is_refused_before_the_env_is_built(tmp_path, monkeypatch):
-    built = []
-    monkeypatch.setattr(cli, "make_training_env", lambda *a: built.append(a))
-    configs = cli.build_configs(cli.parse_args(["--env", "toy", "--device", "cpu", "--update-mode", "cuda_graph",
-                                                "--log-dir", str(tmp_path)]))
+def test_cuda_graph_under_torchrun_is_refused_by_the_agent_a_library_caller_builds(tmp_path):
+    """The command line refuses it before the process group (next test); a caller of build_runner
+    is refused by the agent itself."""
+    config = load_config(parse_args(["--env", "toy", "--device", "cpu", "--update-mode", "cuda_graph",
+                                     "--log-dir", str(tmp_path)]))
     with pytest.raises(ValueError, match="SACConfig.update_mode 'cuda_graph' is for one process; use 'eager' or "
                                          "'auto' under torchrun"):
-        cli.build_runner(configs, Distributed(rank=0, world_size=2))
-    assert built == []
+        build_runner(config, Distributed(rank=0, world_size=2))
 
 
 def test_main_refuses_cuda_graph_under_torchrun_before_joining_the_process_group(tmp_path, monkeypatch, capsys):
@@ -83,14 +84,14 @@ def test_hiding_the_partner_arm_in_the_env_is_refused_under_symmetry(tmp_path):
     yaml.write_text("env: {task: {hide_partner_arm: true}}\n")
     for symmetry in ("actor", "critic", "both"):
         with pytest.raises(ValueError, match=f"hide_partner_arm needs --symmetry none \\(got {symmetry}\\)"):
-            cli.build_configs(cli.parse_args(["--config", str(yaml), "--symmetry", symmetry]))
-    configs = cli.build_configs(cli.parse_args(["--config", str(yaml), "--symmetry", "none"]))
-    assert configs["env"].task.hide_partner_arm
+            load_config(parse_args(["--config", str(yaml), "--symmetry", symmetry]))
+    config = load_config(parse_args(["--config", str(yaml), "--symmetry", "none"]))
+    assert config.env.task.hide_partner_arm
 
 
 def test_the_help_names_the_default_moved_rule(capsys):
     with pytest.raises(SystemExit):
-        cli.parse_args(["--help"])
+        parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert f"(default {RelabelConfig().moved_rule})" in text
 
@@ -107,27 +108,21 @@ def test_act_returns_a_tensor_of_its_own():
 def test_an_overlapped_run_resumes(tmp_path):
     """After a resume the replay starts empty: overlap waits until it holds warmup_steps and one
     learning iteration has run (it drew from the empty replay before)."""
-    first = tiny_toy_runner(tmp_path / "run", 4)
-    first.train = type(first.train)(**{**first.train.__dict__, "overlap_collection": True})
+    first = tiny_toy_runner(tmp_path / "run", 4, flags=("--overlap-collection",))
     first.run()
-    resumed = tiny_toy_runner(tmp_path / "run", 8)
-    resumed.train = type(resumed.train)(**{**resumed.train.__dict__, "overlap_collection": True})
+    resumed = tiny_toy_runner(tmp_path / "run", 8, flags=("--overlap-collection",))
     resumed.load(str(tmp_path / "run" / "checkpoint.pt"))
     assert resumed.agent.updates > 0 and resumed.replay.added == 0
     seen = []
     update = resumed.update
     resumed.update = lambda: seen.append(resumed.replay.added) or update()
     resumed.run()
-    assert resumed.iteration == 8 and seen and min(seen) >= resumed.train.warmup_steps
+    assert resumed.iteration == 8 and seen and min(seen) >= resumed.config.train.warmup_steps
 
 
 def test_the_periodic_evaluation_runs_at_the_fixed_task(tmp_path, monkeypatch):
     from train.evaluation import periodic
-    from train.runner import Runner
-
-    built = tiny_toy_runner(tmp_path / "run", 1)
-    train = type(built.train)(**{**built.train.__dict__, "eval_gap": 0.25, "eval_objects": 2})
-    runner = Runner(built.env, built.agent, built.replay, train, built.configs)
+    runner = tiny_toy_runner(tmp_path / "run", 1, flags=("--eval-gap", "0.25", "--eval-objects", "2"))
     seen = {}
 
     def first_episodes(env, policy, check_every):
@@ -141,7 +136,7 @@ def test_the_periodic_evaluation_runs_at_the_fixed_task(tmp_path, monkeypatch):
     assert seen["curriculum"] == pytest.approx([0.25, float(curriculum[1]), 2.0])
     assert torch.equal(runner.env.curriculum, curriculum), "the training curricula come back"
     with pytest.raises(ValueError, match="TrainConfig.eval_gap must be in"):
-        type(runner.train)(eval_gap=1.5)
+        type(runner.config.train)(eval_gap=1.5)
 
 
 RAMP_YAML = ("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
@@ -155,7 +150,7 @@ def ramp_runner(log_dir, iterations, *flags):
     yaml = f"{log_dir}.yaml"
     with open(yaml, "w") as f:
         f.write(RAMP_YAML)
-    return cli.build_runner(cli.build_configs(cli.parse_args(
+    return build_runner(load_config(parse_args(
         ["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", str(iterations), "--log-dir",
          str(log_dir), "--config", yaml, *flags])))
 
@@ -179,9 +174,9 @@ def test_updates_grow_with_the_replays_fill_after_a_start_and_a_resume(tmp_path,
     env stepped before or beside the updates."""
     def record(runner):
         fills, ran = [], []
-        update, due = runner.update, runner.updates_due
+        update, due = runner.update, runner.schedule.due
         runner.update = lambda: ran.append(runner.replay.filled) or update()
-        runner.updates_due = lambda: fills.append(runner.replay.filled) or due()
+        runner.schedule.due = lambda replay: fills.append(replay.filled) or due(replay)
         return fills, ran
 
     first = ramp_runner(tmp_path / "run", 14, *flags)

@@ -316,6 +316,6 @@ def test_a_checkpoint_from_before_the_critic_trunk_resumes_as_twin():
     del saved["critic_trunk"]
     old = {"configs": upgrade_configs({"network": saved})}
     assert old["configs"]["network"]["critic_trunk"] == "twin"
-    check_resumable("old.pt", old, {"network": NetworkConfig(width=32)})
+    check_resumable("old.pt", old, {"network": asdict(NetworkConfig(width=32))})
     with pytest.raises(CheckpointError, match="network.critic_trunk 'twin' -> 'shared'"):
-        check_resumable("old.pt", old, {"network": NetworkConfig(width=32, critic_trunk="shared")})
+        check_resumable("old.pt", old, {"network": asdict(NetworkConfig(width=32, critic_trunk="shared"))})

@@ -80,7 +80,7 @@ def test_resume_restores_the_learner_and_counts_on(smoke_run, tmp_path):
     saved = torch.load(log_dir / "checkpoint.pt", weights_only=False)
     args = ppo.parse_args(["--device", "cpu", "--num-envs", "4", "--max-iterations", "3", "--steps-per-env", "2",
                            "--seed", "7", "--log-dir", str(tmp_path / "resumed")])
-    trainer = ppo.PPOTrainer(ppo.build_configs(args))
+    trainer = ppo.PPOTrainer(ppo.load_config(args))
     trainer.load(str(log_dir / "checkpoint.pt"))
     alg = trainer.runner.alg
     for name, value in saved["rsl_rl"]["actor_state_dict"].items():

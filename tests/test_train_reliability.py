@@ -19,8 +19,9 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from scenes.layout import END_REASONS
 from tests.toy_runs import TINY_TOY_YAML, tiny_toy_runner
 from train import checkpoint, cli
+from train.config import load_config, parse_args
 from train.replay import ReplayBuffer, ReplayConfig
-from train.runner import NonFiniteLosses
+from train.stopping import NonFiniteLosses
 
 RUNNING, NONFINITE = END_REASONS.index("running"), END_REASONS.index("non-finite state")
 
@@ -139,8 +140,7 @@ def test_a_skipped_first_update_leaves_adams_state_fresh(tmp_path, trained):
 
 
 def test_run_stops_after_k_nonfinite_updates_in_a_row(tmp_path):
-    runner = tiny_toy_runner(tmp_path / "run", 50)
-    runner.train = dataclassed(runner.train, max_nonfinite_streak=5, log_every=1)
+    runner = tiny_toy_runner(tmp_path / "run", 50, flags=("--max-nonfinite-streak", "5", "--log-every", "1"))
     clean = runner.agent.make_batch
     runner.agent.make_batch = lambda replay, generator, demos=None, plans=None: poisoned(clean(replay, generator, demos, plans))
     with pytest.raises(NonFiniteLosses, match=r"updates in a row had a non-finite loss .*max_nonfinite_streak 5"):
@@ -195,7 +195,7 @@ def test_sigterm_leaves_a_checkpoint_that_resumes_with_its_counters(tmp_path, ca
     assert "train.max_iterations 0 -> " in out  # the one setting the flags changed, named
     assert (resumed.iteration, resumed.env_steps) == (n + 2, 8 * (n + 2))
     # The replay refills (warmup_steps 2): the first resumed iteration only collects, the second updates.
-    assert resumed.agent.updates == runner.agent.updates + resumed.updates_per_iteration
+    assert resumed.agent.updates == runner.agent.updates + resumed.schedule.updates_per_iteration
 
 
 def test_runner_load_refuses_other_networks_and_corrupt_files(tmp_path):
@@ -203,7 +203,7 @@ def test_runner_load_refuses_other_networks_and_corrupt_files(tmp_path):
     os.makedirs(tmp_path / "a")
     path = runner.save()
     other = copy.deepcopy(runner)
-    other.configs = {**runner.configs, "network": dataclassed(runner.configs["network"], layers=2)}
+    other.config = dataclassed(runner.config, network=dataclassed(runner.config.network, layers=2))
     with pytest.raises(checkpoint.CheckpointError, match=r"network.layers 1 -> 2"):
         other.load(path)
     data = open(path, "rb").read()
@@ -238,12 +238,12 @@ def test_checkpoint_records_versions_and_commit_and_survives_without_git(tmp_pat
 
 # --- CPU: preset, estimate, quiet Warp ------------------------------------------------------------
 def test_cpu_preset_sets_what_it_says_and_flags_win():
-    configs = cli.build_configs(cli.parse_args(["--preset", "cpu", "--env", "toy"]))
-    train, sac, net = configs["train"], configs["sac"], configs["network"]
+    config = load_config(parse_args(["--preset", "cpu", "--env", "toy"]))
+    train, sac, net = config.train, config.sac, config.network
     assert (train.num_envs, train.log_every, sac.batch_size) == (16, 5, 256)
-    assert (net.width, net.layers, net.feedforward, net.head_hidden, configs["replay"].capacity) == (64, 2, 128, 64, 160_000)
-    configs = cli.build_configs(cli.parse_args(["--preset", "cpu", "--env", "toy", "--batch-size", "128"]))
-    assert configs["sac"].batch_size == 128 and configs["train"].num_envs == 16
+    assert (net.width, net.layers, net.feedforward, net.head_hidden, config.replay.capacity) == (64, 2, 128, 64, 160_000)
+    config = load_config(parse_args(["--preset", "cpu", "--env", "toy", "--batch-size", "128"]))
+    assert config.sac.batch_size == 128 and config.train.num_envs == 16
 
 
 def test_cpu_estimate_leaves_the_learner_untouched(trained):

@@ -9,10 +9,11 @@ import re
 import pytest
 import torch
 
-from train.cli import build_configs, build_runner, parse_args
-from train.replay import ReplayBuffer, ReplayConfig
-from train.runner import Runner, TrainConfig, update_budget, updates_for_ratio
 from bimanual_newton.toy import ToyEnv, scripted_actions
+from train.config import TrainConfig, load_config, parse_args
+from train.replay import ReplayConfig
+from train.runner import build_runner
+from train.schedule import update_budget, updates_for_ratio
 
 TINY_YAML = """
 network: {width: 16, heads: 2, layers: 1, feedforward: 32, head_hidden: 16}
@@ -28,7 +29,7 @@ def tiny_runner(tmp_path, *flags: str, name: str = "run"):
     config.write_text(TINY_YAML)
     args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir", str(tmp_path / name),
                        "--config", str(config), *flags])
-    return build_runner(build_configs(args))
+    return build_runner(load_config(args))
 
 
 # --- replay ratio ---------------------------------------------------------------------
@@ -50,7 +51,7 @@ def test_replay_ratio_arithmetic():
 def test_replay_ratio_flag_sets_the_runners_updates(tmp_path):
     # 8 worlds, batch 32: R = 12 -> 12 x 8 / 32 = 3 updates per iteration.
     runner = tiny_runner(tmp_path, "--replay-ratio", "12", "--max-iterations", "3")
-    assert (runner.updates_per_iteration, runner.replay_ratio) == (3, 12.0)
+    assert (runner.schedule.updates_per_iteration, runner.schedule.replay_ratio) == (3, 12.0)
     runner.run()
     # warmup_steps 2: iterations 2 and 3 update (replay.added >= 2 after the 2nd collection step).
     assert runner.agent.updates == 2 * 3
@@ -60,9 +61,24 @@ def test_conflicting_replay_ratio_and_updates_name_both_values(tmp_path):
     with pytest.raises(ValueError, match=r"replay_ratio 12.0 means 3 updates .* updates_per_iteration is 5"):
         tiny_runner(tmp_path, "--replay-ratio", "12", "--updates-per-iteration", "5")
     runner = tiny_runner(tmp_path, "--replay-ratio", "12", "--updates-per-iteration", "3")  # they agree
-    assert runner.updates_per_iteration == 3
+    assert runner.schedule.updates_per_iteration == 3
     with pytest.raises(ValueError, match="TrainConfig.replay_ratio must be in"):
         TrainConfig(replay_ratio=0.0)
+
+
+def test_a_run_given_updates_per_iteration_resumes_and_its_policy_loads(tmp_path):
+    """Its checkpoint records both fields (5 updates, ratio 32 by default, which would be 8): only the
+    layers above the checkpoint must agree, so a resume keeps the 5 and the policy loads."""
+    from train.config import load_launch
+    from train.policy import load_policy
+
+    tiny_runner(tmp_path, "--updates-per-iteration", "5", "--max-iterations", "1").run()
+    path = str(tmp_path / "run" / "checkpoint.pt")
+    launch = load_launch(parse_args(["--resume", path, "--log-dir", str(tmp_path / "run")]))
+    assert (launch.config.train.updates_per_iteration, launch.config.train.replay_ratio) == (5, 32.0)
+    assert callable(load_policy(path))
+    with pytest.raises(ValueError, match=r"replay_ratio 12.0 means 3 updates .* updates_per_iteration is 5"):
+        load_launch(parse_args(["--resume", path, "--replay-ratio", "12", "--updates-per-iteration", "5"]))
 
 
 # --- evaluation -----------------------------------------------------------------------
@@ -84,8 +100,9 @@ def scripted_eval_runner(tmp_path, env_class=ToyEnv, side_env=False):
     built = tiny_runner(tmp_path)
     config = dataclasses.replace(built.env.config, num_objects=1)
     env = env_class(16, "cpu", config)
-    replay = ReplayBuffer(ReplayConfig(capacity=1024), env.num_envs, env.max_objects, "cpu")
-    runner = Runner(env, built.agent, replay, dataclasses.replace(built.train, side_env=side_env), built.configs)
+    train = dataclasses.replace(built.config.train, num_envs=env.num_envs, side_env=side_env)
+    runner = build_runner(dataclasses.replace(built.config, train=train, replay=ReplayConfig(capacity=1024), env=config),
+                          env=env)
 
     def act(tokens, mask, deterministic=False):
         actions = scripted_actions(runner.outside.get()._obs, config)
@@ -196,7 +213,7 @@ def test_runner_stores_the_final_observation_at_episode_ends_never_the_reset_sta
         assert torch.equal(replay.terminated[row], env.terminated) and torch.equal(replay.truncated[row], env.truncated)
         ends += int(done.sum())
     assert ends >= 8
-    assert runner.agent.updates == (38 * runner.updates_per_iteration if overlap else 0)
+    assert runner.agent.updates == (38 * runner.schedule.updates_per_iteration if overlap else 0)
 
 
 def test_overlapped_collection_learns_from_the_replay_before_the_step(tmp_path):
@@ -264,7 +281,8 @@ def test_the_progress_line_says_what_has_not_happened_yet(tmp_path, capsys):
     """Before any episode ended and any update ran, the line says so ("success -", "no update yet")
     instead of printing nan; once both happened it prints the numbers."""
     runner = tiny_runner(tmp_path, "--max-iterations", "1", "--log-every", "1")
-    runner.train = dataclasses.replace(runner.train, warmup_steps=10 ** 6)  # no update
+    runner.config = dataclasses.replace(runner.config, train=dataclasses.replace(runner.config.train,
+                                                                                 warmup_steps=10 ** 6))  # no update
     runner.run()
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert "success - (0 ep)" in line and "| no update yet" in line and "nan" not in line, line

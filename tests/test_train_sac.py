@@ -10,7 +10,9 @@ import pytest
 import torch
 from torch import nn
 
-from train.cli import build_configs, build_runner, parse_args
+from train.config import load_config, parse_args
+
+from train.runner import build_runner
 from train.replay import Batch
 from train.sac import critic_loss, critic_target
 
@@ -71,14 +73,14 @@ def test_same_seed_gives_identical_first_losses(tmp_path):
     for run in range(2):
         args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", "4",
                            "--log-dir", str(tmp_path / f"run{run}"), "--config", str(config), "--seed", "7"])
-        runner = build_runner(build_configs(args))
+        runner = build_runner(load_config(args))
         runner.run()
         losses.append(runner.first_losses)
     assert losses[0] is not None and set(losses[0]) >= {"loss/critic", "loss/actor", "loss/alpha"}
     assert losses[0] == losses[1]
     args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", "4",
                        "--log-dir", str(tmp_path / "run2"), "--config", str(config), "--seed", "8"])
-    runner = build_runner(build_configs(args))
+    runner = build_runner(load_config(args))
     runner.run()
     assert runner.first_losses != losses[0]  # the seed matters
 

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from scenes import spaces
-from train.cli import build_configs, build_runner, parse_args
+from train.config import load_config, parse_args
+from train.runner import build_runner
 from train.networks import SYMMETRY_MODES, NetworkConfig
 from train.replay import Batch, slot_extent, trim_slots
 from train.sac import SAC, SACConfig
@@ -129,9 +130,9 @@ toy: {num_objects: 2, scene: {max_objects: 5}}
 def test_the_runner_runs_the_slots_of_its_replay_and_observation(tmp_path):
     config = tmp_path / "tiny.yaml"
     config.write_text(TINY_YAML)
-    runner = build_runner(build_configs(parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir",
+    runner = build_runner(load_config(parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--log-dir",
                                                     str(tmp_path / "run"), "--config", str(config)])))
-    assert runner.slots == 5  # nothing seen yet: every slot
+    assert runner.slots.count == 5  # nothing seen yet: every slot
     obs = runner.env.reset()
     seen = []
     update = runner.agent.update
@@ -140,10 +141,10 @@ def test_the_runner_runs_the_slots_of_its_replay_and_observation(tmp_path):
     for _ in range(4):
         obs = runner.collect(obs)
         runner.learn()
-    assert int(runner.replay.slot_extent) == 2 and runner.slots == 2
+    assert int(runner.replay.slot_extent) == 2 and runner.slots.count == 2
     assert seen and set(seen) == {2}
     # A row stored with a later slot active raises the count for every later update.
     runner.replay.mask[0, 0, 3] = 1.0
     runner.replay.slot_extent.fill_(4)
     runner.collect(obs)
-    assert runner.slots == 4
+    assert runner.slots.count == 4

@@ -163,7 +163,8 @@ def test_learner_solves_the_toy_task_and_relabelling_matters(tmp_path):
 def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
     """PeriodicEvaluation.evaluate: one deterministic episode per world, tabled by (objects, handovers); with the
     scripted solver as the policy every world succeeds; training statistics are left as they were."""
-    from train.cli import build_configs, build_runner, parse_args
+    from train.config import load_config, parse_args
+    from train.runner import build_runner
 
     yaml = tmp_path / "toy.yaml"
     yaml.write_text("network: {width: 16, heads: 2, layers: 1, feedforward: 16, head_hidden: 16}\n"
@@ -171,7 +172,7 @@ def test_evaluation_counts_each_world_once_by_objects_and_handovers(tmp_path):
                     "toy: {scene: {max_objects: 2}}\n")
     args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "32", "--max-iterations", "4",
                        "--log-dir", str(tmp_path), "--config", str(yaml)])
-    runner = build_runner(build_configs(args))
+    runner = build_runner(load_config(args))
     scalars = runner.run()
     assert "eval/success" in scalars and ("eval/n1_h0" in scalars or "eval/n1_h1" in scalars)
     # best.pt holds the better of the two evaluations (iterations 2 and 4), as logged.
@@ -197,10 +198,10 @@ def test_best_checkpoint_keeps_the_best_evaluation_of_each_curriculum_stage(tmp_
     the curricula moved on any evaluation replaces it (the task got harder); best.pt loads as a policy."""
     from tests.toy_runs import tiny_toy_runner
     from train.policy import load_policy
-    from train.runner import BEST_NAME
+    from train.config import BEST_NAME
 
     runner = tiny_toy_runner(tmp_path / "run", iterations=1)
-    os.makedirs(runner.train.log_dir)
+    os.makedirs(runner.config.train.log_dir)
     first = next(runner.agent.policy.parameters())
 
     def evaluation(successes: int, marker: float) -> bool:
@@ -210,7 +211,7 @@ def test_best_checkpoint_keeps_the_best_evaluation_of_each_curriculum_stage(tmp_
         table[1, 1] = torch.tensor([successes, 10.0])
         kept = runner.evaluation.keep_best(table, runner.iteration)
         if kept:  # as Runner.run does
-            runner.save(os.path.join(runner.train.log_dir, BEST_NAME))
+            runner.save(os.path.join(runner.config.train.log_dir, BEST_NAME))
         return kept
 
     def saved() -> tuple[float, float]:

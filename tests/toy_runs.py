@@ -8,14 +8,15 @@ TINY_TOY_YAML = ("network: {width: 16, heads: 2, layers: 1, feedforward: 16, hea
 """A small network and replay, 8 worlds, a log line every 2 iterations (8 x 2 env steps)."""
 
 
-def tiny_toy_runner(log_dir, iterations: int, distributed=None):
+def tiny_toy_runner(log_dir, iterations: int, distributed=None, flags: tuple[str, ...] = ()):
     """A runner of ``iterations`` iterations on 8 toy worlds on the CPU, logging to ``log_dir``
-    (its YAML is written beside it, as ``<log_dir>.yaml``)."""
-    from train import cli
+    (its YAML is written beside it, as ``<log_dir>.yaml``); ``flags``: more of the command line."""
+    from train.config import load_config, parse_args
+    from train.runner import build_runner
 
     yaml = f"{log_dir}.yaml"
     with open(yaml, "w") as f:
         f.write(TINY_TOY_YAML)
-    args = cli.parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", str(iterations),
-                           "--log-dir", str(log_dir), "--config", yaml])
-    return cli.build_runner(cli.build_configs(args), distributed)
+    args = parse_args(["--env", "toy", "--device", "cpu", "--num-envs", "8", "--max-iterations", str(iterations),
+                           "--log-dir", str(log_dir), "--config", yaml, *flags])
+    return build_runner(load_config(args), distributed)

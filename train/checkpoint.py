@@ -10,7 +10,6 @@ kind), and the trainer prints which ones they changed (:func:`config_changes`).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import hashlib
 import io
@@ -151,26 +150,26 @@ ADDED_FIELDS = {("network", "critic_trunk"): "twin"}
 checkpoint without the field ran with (the networks they hold need it)."""
 
 
-def upgrade_configs(configs: dict) -> dict:
+def upgrade_configs(saved: dict) -> dict:
     """Saved configs in today's layout, in place: checkpoints before 2026-12-20 kept the symmetry
     mode in the train section (``TrainConfig.symmetry``), now ``NetworkConfig.symmetry``; they may
     lack :data:`ADDED_FIELDS` (set to the value they ran with) and may hold :data:`REMOVED_FIELDS`
     (dropped when they hold the surviving value, else CheckpointError)."""
-    train = configs.get("train") or {}
+    train = saved.get("train") or {}
     if "symmetry" in train:
-        configs.setdefault("network", {}).setdefault("symmetry", train.pop("symmetry"))
+        saved.setdefault("network", {}).setdefault("symmetry", train.pop("symmetry"))
     for (section, name), value in ADDED_FIELDS.items():
-        if configs.get(section):
-            configs[section].setdefault(name, value)
+        if saved.get(section):
+            saved[section].setdefault(name, value)
     for (top, section, name), kept in REMOVED_FIELDS.items():
-        values = (configs.get(top) or {}).get(section) or {}
+        values = (saved.get(top) or {}).get(section) or {}
         if name not in values:
             continue
         value = values.pop(name)
         if kept is not ANY_VALUE and value != kept:
             raise CheckpointError(f"the checkpoint's {top}.{section}.{name} is {value!r}, an option removed "
                                   f"(only {kept!r} remains): this code cannot rebuild its env")
-    return configs
+    return saved
 
 
 @functools.lru_cache(maxsize=1)
@@ -233,10 +232,10 @@ def config_changes(saved: dict, current: dict) -> tuple[list[str], list[str]]:
     return refused, changed
 
 
-def check_resumable(path: str, state: dict, configs: dict):
-    """:class:`CheckpointError` if ``configs`` (section -> config dataclass) change a :data:`FIXED` field
-    of the checkpoint ``state`` read from ``path``."""
-    current = {k: dataclasses.asdict(v) for k, v in configs.items()}
+def check_resumable(path: str, state: dict, current: dict):
+    """:class:`CheckpointError` if ``current`` (section -> its fields as plain data:
+    :meth:`train.config.ConfigTree.sections`) changes a :data:`FIXED` field of the checkpoint
+    ``state`` read from ``path``."""
     refused, _ = config_changes(state.get("configs") or {}, current)
     if refused:
         raise CheckpointError(f"checkpoint {path} cannot resume with these settings: {'; '.join(refused)} "

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import torch
 
-from scenes.layout import CURRICULUM_SLOTS, OBJECT_COUNT_EPS
+from scenes.layout import CURRICULUM_SLOTS, OBJECT_COUNT_EPS, PACING
 
 from .curricula import held_curricula
 from .replay import ReplayBuffer, ReplayConfig
@@ -102,3 +102,33 @@ def collect_demos(env, replay: ReplayBuffer, expert: Callable, steps: int,
             expert.reset(result[2] | result[3])  # the expert's state of worlds that just restarted
     replay.end_episodes()
     return steps
+
+
+class DemoCollection:
+    """What tops the demo replay up (``TrainConfig.demos``): the expert in the outside env
+    (:class:`train.curricula.OutsideEnv`) at the current curricula, for ``transitions`` or one
+    time limit at the current count, whichever is longer; and the curriculum changes it followed."""
+
+    def __init__(self, outside, transitions: int, pacing: torch.Tensor):
+        self.outside, self.transitions, self.pacing = outside, transitions, pacing
+        self.expert = None  # built for the outside env on the first collection
+        self.changes_seen = 0.0
+        """Curriculum changes (``PACING["changes"]``) the demo replay has followed."""
+
+    def collect(self, demos: ReplayBuffer, replay: ReplayBuffer):
+        """One collection into ``demos``; ``replay`` (the online one) has its episodes cut when the
+        collection steps the training env."""
+        env = self.outside.get()
+        if self.expert is None:
+            self.expert = expert_for(env)
+        collect_demos(env, demos, self.expert, demo_collection_steps(self.transitions, env),
+                      cut=replay if env is self.outside.training_env else None)
+        self.followed()
+
+    def followed(self):
+        """The demo replay is at the current curricula (after a collection, or a resume)."""
+        self.changes_seen = float(self.pacing[PACING["changes"]])
+
+    def curricula_changed(self) -> bool:
+        """Whether a curriculum value changed since the demo replay last followed (one host read)."""
+        return float(self.pacing[PACING["changes"]]) != self.changes_seen

@@ -11,11 +11,10 @@ from collections.abc import Callable
 
 import torch
 
-from bimanual_newton.config import config_from_dict
 from bimanual_newton.contract import Observation
 
 from .checkpoint import read_checkpoint
-from .networks import NetworkConfig
+from .config import saved_config
 from .symmetry import build_networks
 
 
@@ -26,9 +25,9 @@ def load_policy(checkpoint: str, device: str | torch.device = "cpu") -> Callable
 
 def policy_from_state(state: dict, device: str | torch.device = "cpu") -> Callable[[Observation], torch.Tensor]:
     """:func:`load_policy` of a checkpoint already read (``read_checkpoint``, configs upgraded)."""
-    configs = state["configs"]
-    network = config_from_dict(NetworkConfig, configs["network"], "NetworkConfig")
-    success_distance = configs["env"]["task"]["success_distance"] if network.phasic else None
+    saved = saved_config(state)
+    network = saved.network
+    success_distance = saved.env.task.success_distance if network.phasic else None
     policy = build_networks(network, success_distance)[0].to(device)
     policy.load_state_dict(state["agent"]["policy"])
     policy.eval()

@@ -35,7 +35,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from rsl_rl.algorithms import PPO
@@ -53,9 +53,9 @@ from bimanual_newton.vecenv import OBS_GROUPS
 from scenes.spaces import ACTION_DIM, policy_dim
 
 from .checkpoint import load_checkpoint_file
+from .config import ConfigTree, TrainConfig
 from .metrics import MetricsWriter, success_scalars
 from .ppo_env import PPOVecEnv, ShapingConfig
-from .runner import TrainConfig
 from .sac import SACConfig
 
 PROG = "python -m train.ppo"
@@ -163,6 +163,23 @@ class PPONetworkConfig:
 SECTIONS = {"train": PPOTrainConfig, "ppo": PPOConfig, "network": PPONetworkConfig, "shaping": ShapingConfig}
 
 
+@dataclass(frozen=True)
+class PPORunConfig(ConfigTree):
+    """Every setting of one PPO run; a checkpoint stores its :meth:`~train.config.ConfigTree.sections`."""
+
+    train: PPOTrainConfig = field(default_factory=PPOTrainConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    network: PPONetworkConfig = field(default_factory=PPONetworkConfig)
+    shaping: ShapingConfig = field(default_factory=ShapingConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+
+    @classmethod
+    def from_sections(cls, data: dict) -> PPORunConfig:
+        """From plain sections (YAML, a checkpoint's); the env's seed defaults to ``train.seed``."""
+        sections = {name: config_from_dict(kind, data.get(name) or {}, kind.__name__) for name, kind in SECTIONS.items()}
+        return cls(**sections, env=EnvConfig.from_dict({"seed": sections["train"].seed, **(data.get("env") or {})}))
+
+
 class LoggedPPO(PPO):
     """rsl-rl's PPO, keeping the loss dict of its last update (the runner passes it only to a writer)."""
 
@@ -201,17 +218,17 @@ def observation_dict(policy: torch.Tensor) -> TensorDict:
 class PPOTrainer:
     """rsl-rl's ``OnPolicyRunner`` one iteration at a time, with our logging, limits and checkpoints."""
 
-    def __init__(self, configs: dict):
-        self.configs = configs
-        self.train: PPOTrainConfig = configs["train"]
+    def __init__(self, config: PPORunConfig):
+        self.config = config
+        self.train = config.train
         torch.manual_seed(self.train.seed)
         device = self.train.device or ("cuda" if torch.cuda.is_available() else "cpu")
         from bimanual_newton import make_env
 
-        self.env = make_env(self.train.num_envs, device, configs["env"])
-        self.vec_env = PPOVecEnv(self.env, configs["shaping"])
+        self.env = make_env(self.train.num_envs, device, config.env)
+        self.vec_env = PPOVecEnv(self.env, config.shaping)
         self.device = self.env.torch_device
-        self.runner = OnPolicyRunner(self.vec_env, rsl_rl_config(self.train, configs["ppo"], configs["network"]),
+        self.runner = OnPolicyRunner(self.vec_env, rsl_rl_config(self.train, config.ppo, config.network),
                                      log_dir=None, device=str(self.device))
         self.writer = MetricsWriter(self.train.log_dir)
         self.iteration = self.env_steps = 0
@@ -286,7 +303,7 @@ class PPOTrainer:
         cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
         return {
             "algorithm": ALGORITHM,
-            "configs": {k: dataclasses.asdict(v) for k, v in self.configs.items()},
+            "configs": self.config.sections(),
             "rsl_rl": self.runner.alg.save(),
             "counters": {"iteration": self.iteration, "env_steps": self.env_steps, "train_seconds": self.train_seconds},
             "curriculum": self.env.curriculum.detach().cpu().clone(),
@@ -342,10 +359,9 @@ def load_ppo_policy(path: str, device: str | torch.device = "cpu") -> Callable[[
 def ppo_policy_from_state(state: dict, device: str | torch.device = "cpu",
                           path: str = "checkpoint") -> Callable[[Observation], torch.Tensor]:
     """:func:`load_ppo_policy` of a checkpoint already read (``path`` names it in errors)."""
-    configs = checked_ppo_state(state, path)["configs"]
-    network = config_from_dict(PPONetworkConfig, configs["network"], "PPONetworkConfig")
-    k = configs["env"]["scene"]["max_objects"]
-    cfg = actor_config(network)
+    saved = PPORunConfig.from_sections(checked_ppo_state(state, path)["configs"])
+    k = saved.env.scene.max_objects
+    cfg = actor_config(saved.network)
     cfg.pop("class_name")
     example = observation_dict(torch.zeros(1, policy_dim(k), device=device))
     actor = MLPModel(example, {"actor": ["policy"], "critic": ["critic"]}, "actor", ACTION_DIM, **cfg).to(device)
@@ -381,8 +397,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def build_configs(args: argparse.Namespace) -> dict:
-    """Every config from the YAML plus flag overrides (flags win)."""
+def load_config(args: argparse.Namespace) -> PPORunConfig:
+    """The run's settings: the YAML with the flags over it (flags win)."""
     data = {}
     if args.config:
         import yaml
@@ -392,10 +408,7 @@ def build_configs(args: argparse.Namespace) -> dict:
         unknown = sorted(set(data) - set(SECTIONS) - {"env"})
         if unknown:
             raise ValueError(f"unknown config sections {unknown}; known: {sorted(SECTIONS) + ['env']}")
-    data = merge(data, config_values(args))
-    configs = {name: config_from_dict(cls, data.get(name) or {}, cls.__name__) for name, cls in SECTIONS.items()}
-    configs["env"] = EnvConfig.from_dict({"seed": configs["train"].seed, **(data.get("env") or {})})
-    return configs
+    return PPORunConfig.from_sections(merge(data, config_values(args)))
 
 
 def with_flag(message: str, args: argparse.Namespace) -> str:
@@ -408,11 +421,11 @@ def main(argv=None) -> PPOTrainer:
     args = parse_args(argv)
     with one_line_errors(PROG):
         try:
-            configs = build_configs(args)
+            config = load_config(args)
             resume = read_ppo_checkpoint(args.resume) if args.resume else None  # before the env is built
         except (ValueError, TypeError) as e:
             raise type(e)(with_flag(str(e), args)) from None
-    trainer = PPOTrainer(configs)
+    trainer = PPOTrainer(config)
     if args.resume:
         trainer.load(args.resume, resume)
         print(f"resumed {args.resume} at iteration {trainer.iteration}, {trainer.env_steps:,} env steps", flush=True)
