@@ -199,9 +199,9 @@ def test_fine_tuning_starts_from_a_trained_checkpoint_with_the_constraints_and_r
     out = capsys.readouterr().out
     log_dir = tmp_path / "run" / "finetune"  # beside the trained run: never over it
     assert f"fine-tuning from {ckpt} ({saved['agent']['updates']:,} updates" in out and "safety constraints on" in out
-    assert tuned.train.log_dir == str(log_dir) and tuned.iteration == 2 and tuned.env_steps == 2 * 2
+    assert tuned.config.train.log_dir == str(log_dir) and tuned.iteration == 2 and tuned.env_steps == 2 * 2
     # The learner carried over: its update count goes on (the replay refills: iteration 1 only collects).
-    assert tuned.agent.updates == saved["agent"]["updates"] + tuned.updates_per_iteration
+    assert tuned.agent.updates == saved["agent"]["updates"] + tuned.schedule.updates_per_iteration
     env = tuned.env.config
     assert env.safety.enabled and env.safety.finger_force_limit == 12.0 and env.action.workspace_y == (-0.18, 0.18)
     rows = [json.loads(line) for line in (log_dir / "metrics.jsonl").read_text().splitlines()]
