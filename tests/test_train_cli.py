@@ -67,3 +67,23 @@ def test_the_sim_run_prints_warp_module_lines_only_with_verbose(tmp_path):
     module_lines = {name: [line for line in out if line.startswith("Module ")] for name, out in lines.items()}
     assert module_lines["quiet"] == [], module_lines["quiet"][:5]
     assert len(module_lines["verbose"]) > 10
+
+
+def test_the_root_config_checks_across_sections_and_comes_back_from_a_checkpoint():
+    """``RunConfig``: the env's config must be the kind ``train.env`` names, the replay must hold one
+    iteration, and a checkpoint's sections read back as the same tree (less the device, not carried)."""
+    import dataclasses
+
+    from bimanual_newton.toy import ToyConfig
+    from train.config import RunConfig, TrainConfig, saved_config
+    from train.replay import ReplayConfig
+
+    with pytest.raises(TypeError, match="RunConfig.env must be a ToyConfig for train.env 'toy', got EnvConfig"):
+        RunConfig(train=TrainConfig(env="toy"))
+    with pytest.raises(ValueError, match=r"ReplayConfig.capacity must be >= 2048 .* got 2000"):
+        RunConfig(train=TrainConfig(num_envs=1024, steps_per_iteration=2), replay=ReplayConfig(capacity=2000))
+    config = RunConfig(train=TrainConfig(env="toy", seed=3, device="cpu", log_every=7),
+                       env=ToyConfig(seed=3, num_objects=2))
+    back = saved_config({"configs": config.sections()})
+    assert back == dataclasses.replace(config, train=dataclasses.replace(config.train, device=None))
+    assert isinstance(back.env, ToyConfig) and back.sections()["train"]["log_every"] == 7
