@@ -60,6 +60,7 @@ import warp as wp
 import newton
 from kernels.actions import action_inputs, action_rule, apply_actions, set_target_rotation
 from kernels.ik import tcp_ik_targets, tcp_poses
+from kernels.layout import table_layout
 from kernels.loss import accumulate_task_loss
 from scenes.config import PandaConfig, SceneConfig
 from scenes.panda import FINGER_TRAVEL
@@ -67,7 +68,6 @@ from scenes.scene import Scene, build_scene
 
 from .arm_ik import TcpKinematics, down_rotation_in_base
 from .config import ActionConfig, IKConfig
-from .sim import table_layout
 
 __all__ = ["DiffConfig", "DiffRollout", "RolloutLoss"]
 

@@ -14,8 +14,10 @@ import numpy as np
 import warp as wp
 
 from kernels.ik import ik_solver, solve_start_poses
+from kernels.layout import table_layout
 from kernels.placement import MAX_OBJECTS
 from kernels.reset import FALLBACK_GOAL, FALLBACK_OBJECT, FALLBACK_START, EpisodeSampling
+from kernels.structs import struct_from
 from scenes.layout import ARM_JOINTS, resting_height
 from scenes.panda import JOINT_LOWER, JOINT_UPPER, PAD_HALF_HEIGHT
 from scenes.config import TABLE_GAP, SceneConfig
@@ -23,7 +25,6 @@ from scenes.scene import READY_Q, arm_base_xform
 
 from .arm_ik import down_rotation_in_base
 from .config import EnvConfig
-from .sim import table_layout
 
 
 def block_extent(scene: SceneConfig) -> tuple[float, float, float]:
@@ -150,41 +151,21 @@ def episode_sampling(config: EnvConfig, *, park_position: wp.array, dh: wp.array
     scene, task = config.scene, config.task
     if scene.max_objects > MAX_OBJECTS:
         raise ValueError(f"SceneConfig.max_objects must be <= {MAX_OBJECTS}, got {scene.max_objects}")
-    p = EpisodeSampling()
-    p.seed = config.seed
-    p.gap_jitter = config.curriculum.gap_jitter
-    p.gap_final = config.curriculum.gap_final
-    p.base_position_noise = task.base_position_noise
-    p.base_yaw_noise = task.base_yaw_noise
-    p.air_goal_prob = task.air_goal_prob
-    p.air_goal_max_objects = task.air_goal_max_objects
-    p.start_in_hand_prob = task.start_in_hand_prob
-    p.object_region = wp.vec2(*task.object_region)
-    p.object_spacing = wp.vec2(*task.object_spacing)
-    p.goal_region = wp.vec3(*task.goal_region)
-    p.goal_spacing = wp.vec2(*task.goal_spacing)
-    p.placement_tries = task.placement_tries
-    p.placement_restarts = task.placement_restarts
-    p.placement_fallbacks = wp.zeros(3, dtype=wp.int32, device=device)
+    spaced = {}
     for name, region, spacing in (("goal", task.goal_region, task.goal_spacing), ("object", task.object_region, task.object_spacing)):
         table, extent = spaced_table(config, region, spacing)
-        setattr(p, f"{name}_spaced", wp.array(table, dtype=wp.float32, device=device))
-        setattr(p, f"{name}_spaced_extent", wp.vec2(*extent))
-    p.start_second_in_hand_prob = task.start_second_in_hand_prob
-    p.grasp_offset = task.start_grasp_offset * block_extent(scene)[0]
-    p.start_pose_tries = task.start_pose_tries
-    p.start_clearance = task.start_clearance
-    p.pad_extent = wp.vec3(*PAD_EXTENT)
-    p.edge_margin = task.table_edge_margin
-    p.layout = table_layout(scene)
-    p.rest_height = resting_height(scene.object_size)
-    p.object_extent = wp.vec3(*block_extent(scene))
-    p.park_position = park_position
-    p.finger_open = READY_Q[ARM_JOINTS]
-    p.start_poses = wp.array(start_poses(config, dh=dh, tcp_in_link7=tcp_in_link7, device=device), dtype=wp.float32, device=device)
-    p.dh = dh
-    p.tcp_in_link7 = tcp_in_link7
-    return p
+        spaced[f"{name}_spaced"] = wp.array(table, dtype=wp.float32, device=device)
+        spaced[f"{name}_spaced_extent"] = wp.vec2(*extent)
+    poses = start_poses(config, dh=dh, tcp_in_link7=tcp_in_link7, device=device)
+    return struct_from(  # the task's fields by name; the rest derived here
+        EpisodeSampling, task, **spaced, seed=config.seed, gap_jitter=config.curriculum.gap_jitter,
+        gap_final=config.curriculum.gap_final, object_region=wp.vec2(*task.object_region),
+        object_spacing=wp.vec2(*task.object_spacing), goal_region=wp.vec3(*task.goal_region),
+        goal_spacing=wp.vec2(*task.goal_spacing), placement_fallbacks=wp.zeros(3, dtype=wp.int32, device=device),
+        grasp_offset=task.start_grasp_offset * block_extent(scene)[0], pad_extent=wp.vec3(*PAD_EXTENT),
+        edge_margin=task.table_edge_margin, layout=table_layout(scene), rest_height=resting_height(scene.object_size),
+        object_extent=wp.vec3(*block_extent(scene)), park_position=park_position, finger_open=READY_Q[ARM_JOINTS],
+        start_poses=wp.array(poses, dtype=wp.float32, device=device), dh=dh, tcp_in_link7=tcp_in_link7)
 
 
 def placement_fallbacks(sampling: EpisodeSampling) -> dict[str, int]:

@@ -18,24 +18,13 @@ import newton
 from newton.sensors import SensorContact
 from kernels.diagnostics import accumulate_solver_health
 from kernels.drive import ARM_JOINTS, ProfileLimits, begin_arm_profile, follow_arm_profile
-from kernels.layout import TableLayout, apply_world_layout, hold_parked_objects, world_indices
+from kernels.layout import apply_world_layout, hold_parked_objects, table_layout, world_indices
 from scenes.panda import ARM_PROFILE_ACCELERATION, ARM_PROFILE_RESYNC, JOINT_VELOCITY_LIMIT
-from scenes.config import SceneConfig
 from scenes.layout import NUM_ARMS
 from scenes.scene import Scene
 
 from .buffers import EpisodeState
 from .config import SimConfig
-
-
-def table_layout(config: SceneConfig) -> TableLayout:
-    """The layout kernels' view of the scene geometry (``kernels.layout.TableLayout``)."""
-    layout = TableLayout()
-    layout.table_width = config.table_size[0]
-    layout.table_top = config.table_top
-    layout.region_x = config.region_x
-    layout.arm_mount = wp.vec2(*config.arm_mount)
-    return layout
 
 
 _OVERFLOW = mujoco_warp.OverflowType

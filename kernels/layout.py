@@ -9,16 +9,23 @@ from __future__ import annotations
 
 import warp as wp
 
+from .structs import struct_from
+
 
 @wp.struct
 class TableLayout:
     """The scene geometry the layout formulas read; built once from ``scenes.config.SceneConfig``
-    (``bimanual_newton.sim.table_layout``)."""
+    (:func:`table_layout`)."""
 
     table_width: float  # x extent of a table [m]
     table_top: float  # table height [m]
     region_x: float  # |x| of the fixed bases, regions and workspace [m]
     arm_mount: wp.vec2  # arm 0's base relative to its region centre (x, y) [m]
+
+
+def table_layout(scene) -> TableLayout:
+    """The layout formulas' view of ``scene`` (a ``scenes.config.SceneConfig``)."""
+    return struct_from(TableLayout, scene, table_width=scene.table_size[0], arm_mount=wp.vec2(*scene.arm_mount))
 
 
 @wp.struct

@@ -27,7 +27,7 @@ from bimanual_newton import mirror
 from kernels.actions import action_rule
 from bimanual_newton.arm_ik import down_rotation_in_base
 from bimanual_newton.config import ActionConfig
-from bimanual_newton.sim import table_layout
+from kernels.layout import table_layout
 from kernels.actions import action_inputs, apply_actions
 from kernels.ik import ik_solver, tcp_ik_targets, tcp_poses
 from kernels.loss import accumulate_task_loss

@@ -17,7 +17,7 @@ from dataclasses import replace
 
 from kernels.actions import action_rule
 from bimanual_newton.config import ActionConfig, EnvConfig
-from bimanual_newton.sim import table_layout
+from kernels.layout import table_layout
 from kernels.actions import action_inputs, apply_actions, workspace_point
 from kernels.layout import (TableLayout, apply_world_layout, cut_region_centre_x, region_centre_x, region_cut, table_centre_x,
                             world_indices)

@@ -28,7 +28,7 @@ import warp as wp
 from bimanual_newton import ActionConfig, CurriculumConfig, EnvConfig, TaskConfig
 from kernels.actions import action_rule
 from kernels.actions import action_inputs, apply_actions
-from bimanual_newton.sim import table_layout
+from kernels.layout import table_layout
 from scenes.layout import END_REASONS
 from scenes.layout import FINGER_Q
 from scenes.panda import FINGER_TRAVEL
