@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 import warp as wp
 
 from kernels.observations import Observations, observations
+from kernels.reset import EpisodeStart
 from kernels.structs import struct_from
 from kernels.task import EpisodeCounters, StepReport
 from scenes import spaces
@@ -78,6 +79,10 @@ class EpisodeState:
     def counters(self) -> EpisodeCounters:
         """The episode counters as the task kernels' one argument (``kernels.task.EpisodeCounters``)."""
         return struct_from(EpisodeCounters, self)
+
+    def episode_start(self) -> EpisodeStart:
+        """The arrays a reset writes as its one argument (``kernels.reset.EpisodeStart``)."""
+        return struct_from(EpisodeStart, self)
 
     @classmethod
     def allocate(cls, n: int, k: int, device, gap: float = 0.0) -> EpisodeState:

@@ -19,7 +19,7 @@ from kernels.actions import action_inputs, action_rule, apply_actions, smooth_tc
 from kernels.curriculum import (PACING_COUNTS, PACING_OPEN, PACING_STEPS, accumulate_episode_stats,
                                 count_cohort_episodes, opened_pacing)
 from kernels.observations import ObserveStage, observation_layout, observe_state, observe_tcp_motion, observe_worlds
-from kernels.reset import ResetStage, episode_start, restart_worlds
+from kernels.reset import ResetStage, restart_worlds
 from kernels.safety import force_rule, penalise_finger_forces
 from kernels.task import block_goals, evaluate_task, task_rule
 from scenes import spaces
@@ -231,10 +231,7 @@ class BimanualEnv:
         self._blocks = block_goals(object_active=ep.object_active, goals=ep.goals, num_objects=ep.num_objects)
         self._counters = ep.counters()
         self._report = self.outputs.report()
-        self._episode_start = episode_start(
-            episode_index=ep.episode_index, table_gap=ep.table_gap, base_offset=ep.base_offset,
-            num_objects=ep.num_objects, object_active=ep.object_active, goals=ep.goals, num_handovers=ep.num_handovers,
-            object_table=ep.object_table, goal_table=ep.goal_table)
+        self._episode_start = ep.episode_start()
         self._reset_stage = ResetStage(
             curriculum=self.curriculum_buf, sampling=self._sampling, index=sim.world_indices, episode=self._episode_start,
             joint_target_q=sim.control.joint_target_q, layout=sim.layout, joint_X_p=sim.model.joint_X_p,

@@ -32,7 +32,6 @@ from kernels.layout import (TableLayout, WorldIndices, apply_world_layout, arm_b
 from kernels.placement import (MAX_OBJECTS, aabb_half_extent, boxes_overlap, child_stream, draw_goal_split,
                                draw_start_flips, fvec16, fvec17, ivec16, place_spaced, random_order, spaced_probability,
                                symmetric)
-from kernels.structs import struct_from
 from kernels.task import BlockGoals, EpisodeCounters, begin_episodes
 from scenes.layout import ARM_COORDS, ARM_JOINTS, FINGER_JOINTS, FINGER_Q, NUM_ARMS
 
@@ -509,15 +508,6 @@ def sample_episodes(*, reset_mask: wp.array, curriculum: wp.array, sampling: Epi
     """
     wp.launch(sample_episodes_kernel, dim=reset_mask.shape[0], device=reset_mask.device,
               inputs=[reset_mask, curriculum, sampling, index], outputs=[episode, joint_q, joint_qd, joint_target_q])
-
-
-def episode_start(*, episode_index: wp.array, table_gap: wp.array, base_offset: wp.array, num_objects: wp.array,
-                  object_active: wp.array, goals: wp.array, num_handovers: wp.array, object_table: wp.array,
-                  goal_table: wp.array) -> EpisodeStart:
-    """The arrays a reset writes as one :class:`EpisodeStart`."""
-    return struct_from(EpisodeStart, episode_index=episode_index, table_gap=table_gap, base_offset=base_offset,
-                       num_objects=num_objects, object_active=object_active, goals=goals, num_handovers=num_handovers,
-                       object_table=object_table, goal_table=goal_table)
 
 
 def clear_solver_warmstart(*, reset_mask: wp.array, qacc_warmstart: wp.array):

@@ -16,6 +16,7 @@ import warp as wp
 
 import kernels.curriculum as cur
 import kernels.reset as reset
+from kernels.structs import struct_from
 from bimanual_newton import episodes
 from bimanual_newton.config import CurriculumConfig, EnvConfig, TaskConfig
 from bimanual_newton.curriculum import advance_curricula, curriculum_rules, initial_curriculum
@@ -69,8 +70,8 @@ class Harness:
             reset_mask=mask, curriculum=wp.array(curriculum, dtype=wp.float32, device=dev), sampling=sampling,
             index=world_indices(arm_q_start=idx.arm_q_start, arm_dof_start=idx.arm_dof_start,
                                 object_q_start=idx.object_q_start, object_dof_start=idx.object_dof_start),
-            episode=reset.episode_start(episode_index=self.episode_index, table_gap=sim.table_gap,
-                                        base_offset=sim.base_offset, object_active=sim.object_active, **self.out),
+            episode=struct_from(reset.EpisodeStart, episode_index=self.episode_index, table_gap=sim.table_gap,
+                                base_offset=sim.base_offset, object_active=sim.object_active, **self.out),
             joint_q=sim.state_0.joint_q, joint_qd=sim.state_0.joint_qd, joint_target_q=sim.control.joint_target_q,
         )
         return self.read()
