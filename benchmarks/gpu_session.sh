@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU runs of this session's issues, after `source .device/setup.sh`. Logs and JSON lines under $OUT.
-# Usage: bash benchmarks/gpu_session.sh [speed|train_bg|watch|expert_curriculum|table2|refactor|experts|experts_quick|sacspeed|toy|core|one|mini|diff|sac|learn|overlap|soak|finetune|redesign|options]
+# Usage: bash benchmarks/gpu_session.sh [house|speed|train_bg|watch|expert_curriculum|table2|refactor|experts|experts_quick|sacspeed|toy|core|one|mini|diff|sac|learn|overlap|soak|finetune|redesign|options]
 #   refactor: env step at 4096 x 8 blocks, the pre-refactor tree (.before/, a `git archive` of the
 #             commit before issue 9, carried in) against .after/ (another archive) or this tree,
 #             interleaved twice on one card;
@@ -225,4 +225,14 @@ if [ "$mode" = "finetune" ]; then
     timeout 150 python -m train.evaluate "$c" --device cuda --num-envs 1024 --episodes 1024 --objects 1 --gap 0.30 \
       --max-minutes 2 --safety --out "$OUT/eval_$(basename "$(dirname "$c")")" 2>&1 | grep -v "^Module" | tail -5
   done
+fi
+if [ "$mode" = "house" ]; then
+  # Issue 38: the rebuilt runner (built once by build_runner, a frozen RunConfig) on CUDA: a short sim
+  # run with overlapped collection, periodic evaluation and demos, a resume of it, and the CUDA tests.
+  timeout 330 python -m train.sac --device cuda --num-envs 1024 --max-iterations 60 --log-every 20 --eval-every 30 \
+    --overlap-collection --log-dir /tmp/house 2>&1 | grep -v "^Module" | tee "$OUT/house.log" | tail -8
+  timeout 120 python -m train.sac --device cuda --resume /tmp/house/checkpoint.pt --max-iterations 80 --log-every 20 \
+    --log-dir /tmp/house 2>&1 | grep -v "^Module" | tee -a "$OUT/house.log" | tail -6
+  cp /tmp/house/metrics.jsonl "$OUT/house_metrics.jsonl"
+  if python3 -c "import pytest" 2>/dev/null; then timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -4; fi
 fi
