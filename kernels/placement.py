@@ -18,6 +18,26 @@ fvec16 = wp.types.vector(length=MAX_OBJECTS, dtype=wp.float32)
 fvec17 = wp.types.vector(length=MAX_OBJECTS + 1, dtype=wp.float32)
 
 
+@wp.struct
+class SpacingRule:
+    """How one kind of point (blocks, goals) is placed: where, how far apart, how hard to try."""
+
+    extent: wp.vec2  # (x, y) extent of the region the candidates are uniform over (offsets from its centre) [m]
+    spacing: wp.vec2  # (sx, sy): points of one table |dx| > sx or |dy| > sy apart [m]
+    tries: int  # candidates per point before a table restarts
+    restarts: int  # redraws of a table's points before the other table is tried
+
+
+@wp.func
+def spacing_rule(extent: wp.vec2, spacing: wp.vec2, tries: int, restarts: int) -> SpacingRule:
+    rule = SpacingRule()
+    rule.extent = extent
+    rule.spacing = spacing
+    rule.tries = tries
+    rule.restarts = restarts
+    return rule
+
+
 @wp.func
 def symmetric(u: float, half_range: float) -> float:
     """Map u in [0, 1) to [-half_range, half_range).
@@ -39,16 +59,16 @@ def separation(c: wp.vec2, xs: fvec16, ys: fvec16, tables: ivec16, count: int, t
 
 
 @wp.func
-def draw_spaced(stream: wp.uint32, xs: fvec16, ys: fvec16, tables: ivec16, count: int, table: int, extent: wp.vec2,
-                spacing: wp.vec2, tries: int) -> wp.vec3:
-    """(x, y, separation) of the first of ``tries`` candidates uniform over ``extent`` (offsets from the
-    region centre) that is spaced from the points on ``table``, else the best candidate seen."""
+def draw_spaced(stream: wp.uint32, xs: fvec16, ys: fvec16, tables: ivec16, count: int, table: int,
+                rule: SpacingRule) -> wp.vec3:
+    """(x, y, separation) of the first of ``rule.tries`` candidates uniform over ``rule.extent`` (offsets
+    from the region centre) that is spaced from the points on ``table``, else the best candidate seen."""
     state = stream
     best = wp.vec3(0.0, 0.0, -1.0)
-    for i in range(tries):
-        x = symmetric(wp.randf(state), 0.5 * extent[0])
-        y = symmetric(wp.randf(state), 0.5 * extent[1])
-        sep = separation(wp.vec2(x, y), xs, ys, tables, count, table, spacing)
+    for i in range(rule.tries):
+        x = symmetric(wp.randf(state), 0.5 * rule.extent[0])
+        y = symmetric(wp.randf(state), 0.5 * rule.extent[1])
+        sep = separation(wp.vec2(x, y), xs, ys, tables, count, table, rule.spacing)
         if sep > best[2]:
             best = wp.vec3(x, y, sep)
         if sep > 1.0:
@@ -57,8 +77,7 @@ def draw_spaced(stream: wp.uint32, xs: fvec16, ys: fvec16, tables: ivec16, count
 
 
 @wp.func
-def replace_table(stream: wp.uint32, xs: fvec16, ys: fvec16, tables: ivec16, k: int, table: int, extent: wp.vec2,
-                  spacing: wp.vec2, tries: int):
+def replace_table(stream: wp.uint32, xs: fvec16, ys: fvec16, tables: ivec16, k: int, table: int, rule: SpacingRule):
     """Redraw, in order, the points 0..k-1 on ``table`` and point k there, each spaced from the ones
     redrawn before it. Returns (xs, ys, tables, 1) when all were spaced (point k on ``table``), else
     the inputs unchanged and 0."""
@@ -72,8 +91,7 @@ def replace_table(stream: wp.uint32, xs: fvec16, ys: fvec16, tables: ivec16, k: 
     ok = int(1)
     for j in range(k + 1):
         if ok == 1 and (j == k or tables[j] == table):
-            c = draw_spaced(wp.uint32(wp.rand_init(int(stream), j)), new_xs, new_ys, new_tables, k + 1, table,
-                            extent, spacing, tries)
+            c = draw_spaced(wp.uint32(wp.rand_init(int(stream), j)), new_xs, new_ys, new_tables, k + 1, table, rule)
             if c[2] > 1.0:
                 new_xs[j] = c[0]
                 new_ys[j] = c[1]
@@ -218,27 +236,25 @@ def boxes_overlap(lo0: wp.vec3, hi0: wp.vec3, lo1: wp.vec3, hi1: wp.vec3, margin
 
 
 @wp.func
-def place_spaced(stream: int, xs: fvec16, ys: fvec16, tables: ivec16, k: int, table: int, extent: wp.vec2,
-                 spacing: wp.vec2, tries: int, restarts: int):
-    """Place point k by the spacing rule: up to ``tries`` candidates on ``table``; then up to
-    ``restarts`` redraws of all of that table's points (:func:`replace_table`); then ``tries`` on the
-    other table; else the best first candidate, unspaced.
+def place_spaced(stream: int, xs: fvec16, ys: fvec16, tables: ivec16, k: int, table: int, rule: SpacingRule):
+    """Place point k by the spacing rule: up to ``rule.tries`` candidates on ``table``; then up to
+    ``rule.restarts`` redraws of all of that table's points (:func:`replace_table`); then ``tries`` on
+    the other table; else the best first candidate, unspaced.
 
     Returns (xs, ys, tables, table used, 1 if spaced else 0); points of a restarted table move too.
     """
-    c = draw_spaced(wp.rand_init(stream, k), xs, ys, tables, k, table, extent, spacing, tries)
+    c = draw_spaced(wp.rand_init(stream, k), xs, ys, tables, k, table, rule)
     if c[2] > 1.0:
         xs[k] = c[0]
         ys[k] = c[1]
         tables[k] = table
         return xs, ys, tables, table, 1
-    for r in range(restarts):
-        nx, ny, nt, ok = replace_table(wp.rand_init(stream, (r + 2) * MAX_OBJECTS + k), xs, ys, tables, k, table,
-                                       extent, spacing, tries)
+    for r in range(rule.restarts):
+        nx, ny, nt, ok = replace_table(wp.rand_init(stream, (r + 2) * MAX_OBJECTS + k), xs, ys, tables, k, table, rule)
         if ok == 1:
             return nx, ny, nt, table, 1
     other = 1 - table
-    c2 = draw_spaced(wp.rand_init(stream, MAX_OBJECTS + k), xs, ys, tables, k, other, extent, spacing, tries)
+    c2 = draw_spaced(wp.rand_init(stream, MAX_OBJECTS + k), xs, ys, tables, k, other, rule)
     if c2[2] > 1.0:
         xs[k] = c2[0]
         ys[k] = c2[1]

@@ -31,13 +31,15 @@ from kernels.layout import (TableLayout, WorldIndices, apply_world_layout, arm_b
                             region_cut)
 from kernels.placement import (MAX_OBJECTS, aabb_half_extent, boxes_overlap, child_stream, draw_goal_split,
                                draw_start_flips, fvec16, fvec17, ivec16, place_spaced, random_order, spaced_probability,
-                               symmetric)
+                               spacing_rule, symmetric)
 from kernels.task import BlockGoals, EpisodeCounters, begin_episodes
 from scenes.layout import ARM_COORDS, ARM_JOINTS, FINGER_JOINTS, FINGER_Q, NUM_ARMS
 
 FALLBACK_GOAL = wp.constant(0)
 FALLBACK_OBJECT = wp.constant(1)
 FALLBACK_START = wp.constant(2)
+EMPTY_BOX = wp.constant(1.0e9)
+"""Corner of a box no box overlaps (lo at +this, hi at -this) [m]."""
 """Slots of ``EpisodeSampling.placement_fallbacks`` (FALLBACK_START: an arm's start pose kept although
 its hand or held block does not clear the blocks, the table or the other hand)."""
 STREAM_GOAL_ORDER = wp.constant(1)
@@ -198,13 +200,13 @@ def place_blocks(stream: int, p: EpisodeSampling, n: int, st: ivec16, hand_objec
     start_table = ivec16()
     for k in range(MAX_OBJECTS):
         ot[k] = -1
+    rule = spacing_rule(extent, p.object_spacing, p.placement_tries, p.placement_restarts)
     for k in range(n):
         if hand_object[st[k]] == k:
             ot[k] = -2  # held: outside every table's spacing check
             start_table[k] = st[k]
         else:
-            ox, oy, ot, t_used, spaced = place_spaced(stream, ox, oy, ot, k, st[k], extent, p.object_spacing,
-                                                      p.placement_tries, p.placement_restarts)
+            ox, oy, ot, t_used, spaced = place_spaced(stream, ox, oy, ot, k, st[k], rule)
             start_table[k] = t_used
             if spaced == 0:
                 wp.atomic_add(p.placement_fallbacks, FALLBACK_OBJECT, 1)
@@ -223,9 +225,9 @@ def place_goals(stream: int, p: EpisodeSampling, n: int, gt: ivec16, start_table
         gp[k] = -1
     handovers = int(0)
     goals_on = wp.vec2i(0, 0)
+    rule = spacing_rule(extent, p.goal_spacing, p.placement_tries, p.placement_restarts)
     for k in range(n):
-        gx, gy, gp, g, spaced = place_spaced(stream, gx, gy, gp, k, gt[k], extent, p.goal_spacing,
-                                             p.placement_tries, p.placement_restarts)
+        gx, gy, gp, g, spaced = place_spaced(stream, gx, gy, gp, k, gt[k], rule)
         if spaced == 0:
             wp.atomic_add(p.placement_fallbacks, FALLBACK_GOAL, 1)
         goal_table[k] = g
@@ -276,13 +278,36 @@ def onto_tables(ox: fvec16, ot: ivec16, n: int, gap: float, shift: float, layout
     return x
 
 
+@wp.struct
+class TableBlocks:
+    """The blocks resting on the tables at an episode's start, as the start-pose check sees them."""
+
+    n: int  # blocks drawn (the first n slots)
+    x: fvec16  # world x [m]
+    y: fvec16  # world y [m]
+    table: ivec16  # >= 0: on that table; -1 parked, -2 held
+    yaw: fvec16  # [rad]
+    rest_z: float  # resting centre height [m]
+
+
 @wp.func
-def start_pose_candidate(p: EpisodeSampling, base: wp.transform, row: int, held: int, grasp: float, n: int,
-                         ox: fvec16, oy: fvec16, ot: ivec16, yaw: fvec16, rest_z: float, check_hand: bool,
-                         hand_lo: wp.vec3, hand_hi: wp.vec3):
+def table_blocks(n: int, x: fvec16, y: fvec16, table: ivec16, yaw: fvec16, rest_z: float) -> TableBlocks:
+    b = TableBlocks()
+    b.n = n
+    b.x = x
+    b.y = y
+    b.table = table
+    b.yaw = yaw
+    b.rest_z = rest_z
+    return b
+
+
+@wp.func
+def start_pose_candidate(p: EpisodeSampling, base: wp.transform, row: int, held: int, grasp: float,
+                         blocks: TableBlocks, hand_lo: wp.vec3, hand_hi: wp.vec3):
     """(clears, hand box lo, hi, held block position, rotation, TCP height) of start-pose row ``row`` on
     ``base``: does its hand (and the block it holds, ``held`` >= 0) clear the blocks on the tables, the
-    table top and (``check_hand``) the other hand's box?"""
+    table top and the other hand's box (``hand_lo``, ``hand_hi``; an empty box when there is none yet)?"""
     q7 = vec7()
     for j in range(7):
         q7[j] = p.start_poses[row, j]
@@ -303,30 +328,29 @@ def start_pose_candidate(p: EpisodeSampling, base: wp.transform, row: int, held:
         lo = wp.min(lo, pos - half)
         hi = wp.max(hi, pos + half)
         clear = pos[2] - half[2] > p.layout.table_top - p.start_clearance
-    for k in range(n):
-        if ot[k] >= 0:
-            r = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw[k])
+    for k in range(blocks.n):
+        if blocks.table[k] >= 0:
+            r = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), blocks.yaw[k])
             half = aabb_half_extent(r, 0.5 * p.object_extent)
-            centre = wp.vec3(ox[k], oy[k], rest_z)
+            centre = wp.vec3(blocks.x[k], blocks.y[k], blocks.rest_z)
             if boxes_overlap(lo, hi, centre - half, centre + half, p.start_clearance):
                 clear = False
-    if check_hand and boxes_overlap(lo, hi, hand_lo, hand_hi, p.start_clearance):
+    if boxes_overlap(lo, hi, hand_lo, hand_hi, p.start_clearance):
         clear = False
     return clear, lo, hi, pos, rot, tcp_pos[2]
 
 
 @wp.func
 def draw_start_poses(state: wp.uint32, p: EpisodeSampling, gap: float, base0: wp.vec3, base1: wp.vec3,
-                     hand_object: wp.vec2i, hand_arm: int, grasp: fvec16, n: int, ox: fvec16, oy: fvec16, ot: ivec16,
-                     yaw: fvec16, rest_z: float):
+                     hand_object: wp.vec2i, hand_arm: int, grasp: fvec16, blocks: TableBlocks):
     """(start-pose row of each arm, pose of the block in ``hand_arm``'s hand, of the one in the other
     hand, state): per arm, the first of ``start_pose_tries`` rows whose hand (and held block) clears the
     blocks on the tables, the table top and the other hand (:func:`start_pose_candidate`); else the try
     with the highest TCP."""
     s = state
     start_pose = wp.vec2i(0, 0)
-    hand_lo = wp.vec3()  # arm 0's hand box, checked by arm 1
-    hand_hi = wp.vec3()
+    hand_lo = wp.vec3(EMPTY_BOX, EMPTY_BOX, EMPTY_BOX)  # arm 0's hand box, checked by arm 1 (arm 0 sees it empty)
+    hand_hi = wp.vec3(-EMPTY_BOX, -EMPTY_BOX, -EMPTY_BOX)
     block0_pos = wp.vec3()  # in the hand of hand_arm
     block0_rot = wp.quat_identity()
     block1_pos = wp.vec3()  # in the other hand
@@ -346,8 +370,8 @@ def draw_start_poses(state: wp.uint32, p: EpisodeSampling, gap: float, base0: wp
                 row = int(0)
                 if rows > 1:
                     row = wp.randi(s, 0, rows)
-                clear, lo, hi, pos, rot, tcp_z = start_pose_candidate(p, base, row, held, grasp_held, n, ox, oy, ot,
-                                                                      yaw, rest_z, arm == 1, hand_lo, hand_hi)
+                clear, lo, hi, pos, rot, tcp_z = start_pose_candidate(p, base, row, held, grasp_held, blocks, hand_lo,
+                                                                      hand_hi)
                 if clear or tcp_z > best_z:
                     best_z = tcp_z
                     start_pose[arm] = row
@@ -442,8 +466,9 @@ def sample_episodes_kernel(
     yaw, state = draw_block_yaws(state, n)
     ox = onto_tables(ox, ot, n, gap, object_cut[0], p.layout)
     rest_z = p.layout.table_top + p.rest_height
+    blocks = table_blocks(n, ox, oy, ot, yaw, rest_z)
     start_pose, block0_pos, block0_rot, block1_pos, block1_rot, state = draw_start_poses(
-        state, p, gap, base0, base1, hand_object, hand_arm, grasp, n, ox, oy, ot, yaw, rest_z)
+        state, p, gap, base0, base1, hand_object, hand_arm, grasp, blocks)
 
     # The episode's record and start state.
     episode.table_gap[w] = gap
