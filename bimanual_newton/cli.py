@@ -118,6 +118,15 @@ def check_device(device: str | None) -> str | None:
     return device
 
 
+def default_device(device: str | None) -> str:
+    """``device``, or for None (and "auto") CUDA when torch sees a GPU, else the CPU."""
+    if device not in (None, "auto"):
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
 def add_common_args(p: argparse.ArgumentParser):
     """``--device`` and ``--verbose`` (Warp's module-load lines)."""
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")

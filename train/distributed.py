@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from bimanual_newton.cli import default_device
 from scenes.layout import PACING, PACING_COUNTED
 
 
@@ -137,7 +138,7 @@ def init_distributed(device: str | None) -> tuple[Distributed, str | None]:
     if world_size <= 1:
         return Distributed(), device
     rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = (device or ("cuda" if torch.cuda.is_available() else "cpu")).startswith("cuda")
+    use_cuda = default_device(device).startswith("cuda")
     if use_cuda:
         os.environ.setdefault("NCCL_NVLS_ENABLE", "0")
         os.environ.setdefault("TORCH_SYMM_MEM_DISABLE_MULTICAST", "1")

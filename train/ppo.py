@@ -43,7 +43,7 @@ from rsl_rl.models import MLPModel
 from rsl_rl.runners import OnPolicyRunner
 from tensordict import TensorDict
 
-from bimanual_newton.cli import ArgumentParser, one_line_errors
+from bimanual_newton.cli import ArgumentParser, default_device, one_line_errors
 from bimanual_newton.config_flags import add_config_flags, config_values, field_names, merge, plain, typed_flags
 from bimanual_newton.config_flags import with_flag as cli_with_flag
 from bimanual_newton.config import EnvConfig, config_from_dict
@@ -222,7 +222,7 @@ class PPOTrainer:
         self.config = config
         self.train = config.train
         torch.manual_seed(self.train.seed)
-        device = self.train.device or ("cuda" if torch.cuda.is_available() else "cpu")
+        device = default_device(self.train.device)
         from bimanual_newton import make_env
 
         self.env = make_env(self.train.num_envs, device, config.env)

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from bimanual_newton.cli import default_device
 from bimanual_newton.contract import VecEnv
 
 from .checkpoint import check_resumable, provenance, read_checkpoint
@@ -87,7 +88,7 @@ def build_runner(config: RunConfig, distributed: Distributed | None = None, env:
 
 def make_training_env(kind: str, num_envs: int, device: str | None, config) -> VecEnv:
     """The training env: the Newton env (``kind`` sim) or the toy; ``device`` None: CUDA when available."""
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    device = default_device(device)
     if kind == "toy":
         from bimanual_newton.toy import ToyEnv
 
