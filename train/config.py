@@ -226,6 +226,7 @@ class Launch:
     checkpoint: dict | None = None
     """That checkpoint, read once and checked against ``config``."""
     preset: str | None = None
+    """``--preset``, for the CPU estimate's advice."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:
