@@ -68,7 +68,8 @@ def test_conflicting_replay_ratio_and_updates_name_both_values(tmp_path):
 
 def test_a_run_given_updates_per_iteration_resumes_and_its_policy_loads(tmp_path):
     """Its checkpoint records both fields (5 updates, ratio 32 by default, which would be 8): only the
-    layers above the checkpoint must agree, so a resume keeps the 5 and the policy loads."""
+    layers above the checkpoint must agree, so a resume keeps the 5 and the policy loads; a ratio given
+    on the resume sets the budget instead of the saved count."""
     from train.config import load_launch
     from train.policy import load_policy
 
@@ -77,6 +78,8 @@ def test_a_run_given_updates_per_iteration_resumes_and_its_policy_loads(tmp_path
     launch = load_launch(parse_args(["--resume", path, "--log-dir", str(tmp_path / "run")]))
     assert (launch.config.train.updates_per_iteration, launch.config.train.replay_ratio) == (5, 32.0)
     assert callable(load_policy(path))
+    ratio = load_launch(parse_args(["--resume", path, "--replay-ratio", "12", "--log-dir", str(tmp_path / "run")]))
+    assert (ratio.config.train.updates_per_iteration, ratio.config.train.replay_ratio) == (0, 12.0), "the ratio given wins"
     with pytest.raises(ValueError, match=r"replay_ratio 12.0 means 3 updates .* updates_per_iteration is 5"):
         load_launch(parse_args(["--resume", path, "--replay-ratio", "12", "--updates-per-iteration", "5"]))
 

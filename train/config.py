@@ -289,6 +289,8 @@ def load_config(args: argparse.Namespace, saved: dict | None = None) -> RunConfi
         check_types(cls, data.get(section) or {}, section)  # the YAML's kinds; the flags' are typed by argparse
     data = flags.merge(data, given)
     asked = {name for layer in (*layers, given) for name in layer.get("train") or {}}  # not the checkpoint's
+    if "replay_ratio" in asked and "updates_per_iteration" not in asked and "train" in (saved or {}):
+        data["train"] = {**data["train"], "updates_per_iteration": 0}  # the ratio given sets the budget, not the saved count
     sections = {name: config_from_dict(cls, {k: v for k, v in (data.get(name) or {}).items()
                                              if not saved or k in known_fields(cls)}, cls.__name__)
                 for name, cls in SECTIONS.items()}
