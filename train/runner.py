@@ -6,10 +6,10 @@ progress line, ``metrics.jsonl`` and TensorBoard), :class:`train.evaluation.peri
 several ranks :class:`train.distributed.CurriculumSync`.
 
 :func:`build_runner` builds every collaborator from a :class:`train.config.RunConfig`; the
-:class:`Runner` only holds them. Each iteration runs ``steps_per_iteration`` env steps of every world with the stochastic policy
-(uniform random actions until the first update) and then ``Runner.updates_per_iteration`` SAC
-updates, as many as the replay ratio asks (:class:`train.schedule.UpdateSchedule`); the algorithm makes its
-own batches from the replay (:meth:`train.sac.SAC.update`: sample, relabel, n-step). With
+:class:`Runner` only holds them. Each iteration runs ``steps_per_iteration`` env steps of every
+world with the stochastic policy (uniform random actions until the first update) and then as many
+SAC updates as the replay ratio asks (:class:`train.schedule.UpdateSchedule`); the algorithm makes
+its own batches from the replay (:meth:`train.sac.SAC.update`: sample, relabel, n-step). With
 ``TrainConfig.overlap_collection`` the env steps while the updates run (on CUDA, side by side).
 Nothing syncs with the host inside an iteration: losses stay tensors and are read every
 ``log_every`` iterations, with the success statistics and the curriculum.
