@@ -50,7 +50,10 @@ def test_the_learners_cuda_options_update(fields):
 
 def test_the_cuda_graph_warm_up_leaves_the_learner_as_one_eager_update_would():
     """The same start and batch: one graphed update (after its warm-up and capture) and one eager
-    update leave the same networks and Adam moments (TF32 off: fp32 both)."""
+    update leave the same networks and Adam moments (TF32 off: fp32 both), up to fp32 rounding: the
+    captured kernels may sum in another order (H200, 2026-12-25: one weight of 1024 off by 4.6e-6), so
+    every difference must stay far below the step one update takes (a warm-up update left in would
+    double it)."""
     agents = []
     for mode in ("eager", "cuda_graph"):
         torch.manual_seed(0)
@@ -58,16 +61,19 @@ def test_the_cuda_graph_warm_up_leaves_the_learner_as_one_eager_update_would():
                           relabel=RelabelConfig(mode="none")))
     eager, graphed = agents
     graphed.load_state_dict(eager.state_dict())
+    start = [p.detach().clone() for p in eager.critic.parameters()]
     replay = toy_replay("cuda")
     batch = eager.make_batch(replay, torch.Generator(device="cuda").manual_seed(1))
     eager.update_batch(batch)
     graphed.update_batch(dataclasses.replace(batch))
     assert graphed.update_mode == "cuda_graph"
-    for a, b in zip(eager.critic.parameters(), graphed.critic.parameters()):
-        torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-5)
+    for s0, a, b in zip(start, eager.critic.parameters(), graphed.critic.parameters()):
+        step = float((a - s0).abs().max())
+        assert step > 0 and float((b - a).abs().max()) <= 0.05 * step, (float((b - a).abs().max()), step)
     sa, sb = eager.critic_optimizer.state_dict()["state"], graphed.critic_optimizer.state_dict()["state"]
     for i in sa:
-        torch.testing.assert_close(sb[i]["exp_avg"], sa[i]["exp_avg"], atol=1e-6, rtol=1e-5)
+        scale = float(sa[i]["exp_avg"].abs().max())
+        assert float((sb[i]["exp_avg"] - sa[i]["exp_avg"]).abs().max()) <= 1e-3 * scale + 1e-12
         assert float(sb[i]["step"]) == float(sa[i]["step"]) == 1.0
 
 
