@@ -68,12 +68,15 @@ def test_the_cuda_graph_warm_up_leaves_the_learner_as_one_eager_update_would():
     graphed.update_batch(dataclasses.replace(batch))
     assert graphed.update_mode == "cuda_graph"
     for s0, a, b in zip(start, eager.critic.parameters(), graphed.critic.parameters()):
-        step = float((a - s0).abs().max())
-        assert step > 0 and float((b - a).abs().max()) <= 0.25 * step, (float((b - a).abs().max()), step)
+        step = float((a - s0).detach().abs().max())
+        diff = float((b - a).detach().abs().max())
+        assert step > 0 and diff <= 0.25 * step, (diff, step)
     sa, sb = eager.critic_optimizer.state_dict()["state"], graphed.critic_optimizer.state_dict()["state"]
     for i in sa:
         scale = float(sa[i]["exp_avg"].abs().max())
-        assert float((sb[i]["exp_avg"] - sa[i]["exp_avg"]).abs().max()) <= 1e-3 * scale + 1e-12
+        # Atomic sums (index_add) make the gradients' rounding differ too (H200: 0.2 % of the largest moment);
+        # a warm-up update left in would leave moments ~1.9x as large.
+        assert float((sb[i]["exp_avg"] - sa[i]["exp_avg"]).abs().max()) <= 0.02 * scale + 1e-12
         assert float(sb[i]["step"]) == float(sa[i]["step"]) == 1.0
 
 
