@@ -229,10 +229,11 @@ fi
 if [ "$mode" = "house" ]; then
   # Issue 38: the rebuilt runner (built once by build_runner, a frozen RunConfig) on CUDA: a short sim
   # run with overlapped collection, periodic evaluation and demos, a resume of it, and the CUDA tests.
-  timeout 330 python -m train.sac --device cuda --num-envs 1024 --max-iterations 60 --log-every 20 --eval-every 30 \
+  # On a fresh machine the kernel compile, the first reset and the demos take most of the first run's time.
+  timeout 380 python -m train.sac --device cuda --num-envs 1024 --max-iterations 60 --log-every 20 --eval-every 30 \
     --overlap-collection --log-dir /tmp/house 2>&1 | grep -v "^Module" | tee "$OUT/house.log" | tail -8
-  timeout 120 python -m train.sac --device cuda --resume /tmp/house/checkpoint.pt --max-iterations 80 --log-every 20 \
+  timeout 150 python -m train.sac --device cuda --resume /tmp/house/checkpoint.pt --max-iterations 80 --log-every 20 \
     --log-dir /tmp/house 2>&1 | grep -v "^Module" | tee -a "$OUT/house.log" | tail -6
   cp /tmp/house/metrics.jsonl "$OUT/house_metrics.jsonl"
-  if python3 -c "import pytest" 2>/dev/null; then timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -4; fi
+  if python3 -c "import pytest" 2>/dev/null; then timeout 50 python3 -m pytest -q -p no:cacheprovider tests/test_gpu.py 2>&1 | tail -4; fi
 fi
