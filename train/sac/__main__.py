@@ -1,5 +1,6 @@
-"""``python -m train.sac``: the command line (flags, YAML, presets) is :mod:`train.cli`'s. A module of
-its own, so the SAC code (the package) is loaded once and imports no command line."""
+"""``python -m train.sac``: runs :func:`train.cli.main` (the flags, YAML and presets are
+:mod:`train.config`'s). A module of its own, so the SAC code (the package) is loaded once and imports
+no command line."""
 
 from ..cli import main
 
