@@ -17,8 +17,7 @@ FINGER_0 = wp.constant(FINGER_Q)
 FINGER_INCREMENTAL = wp.constant(0)
 FINGER_ABSOLUTE = wp.constant(1)
 FINGER_CODES = {"incremental": FINGER_INCREMENTAL, "absolute": FINGER_ABSOLUTE}
-"""``ActionConfig.finger_mode`` -> its code (the names are ``bimanual_newton.config.FINGER_MODES``)."""
-"""``finger_mode`` codes (``bimanual_newton.config.FINGER_MODES`` order)."""
+"""``ActionConfig.finger_mode`` -> its code, in ``bimanual_newton.config.FINGER_MODES`` order."""
 
 
 @wp.func

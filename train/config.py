@@ -313,7 +313,7 @@ def load_config(args: argparse.Namespace, saved: dict | None = None) -> RunConfi
 def saved_config(state: dict) -> RunConfig:
     """The settings a checkpoint (as :func:`~train.checkpoint.read_checkpoint` returns it) ran with,
     less what a resume does not carry (the device; the env's seed follows ``train.seed``)."""
-    return load_config(parse_args([]), saved_defaults(state))
+    return load_config(argparse.Namespace(preset=None, config=None), saved_defaults(state))  # no flags
 
 
 def make_log_dir(path: str):

@@ -62,11 +62,10 @@ def build_runner(config: RunConfig, distributed: Distributed | None = None, env:
     if train.eval_objects > env.max_objects:
         raise ValueError(f"TrainConfig.eval_objects {train.eval_objects} is more than the env's {env.max_objects} "
                          f"object slots")
-    device = env.torch_device
-    agent = SAC(config.sac, config.network, device, relabel=config.relabel, task=env.config.task,
+    agent = SAC(config.sac, config.network, env.torch_device, relabel=config.relabel, task=env.config.task,
                 scene=env.config.scene, distributed=d)
+    device = agent.device  # the env's, as a torch.device
     replay = ReplayBuffer(config.replay, env.num_envs, env.max_objects, device)
-    device = agent.device  # a torch.device
     sync = CurriculumSync(env, d) if d.active else None
     pacing = sync.pacing if sync is not None else env.curriculum_pacing
     schedule = UpdateSchedule(train, env.num_envs, config.sac.batch_size)
